@@ -1,0 +1,292 @@
+"""The session configuration: one pydantic model of ``session.yaml``.
+
+Every field is documented in docs/session-format.md. Paths are relative to the
+session folder. Loading never repairs anything: an unknown key, a missing file or
+a wrong shape raises ``ConfigError`` with one line naming the file and the field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+from .errors import ConfigError
+
+FORMAT_VERSION = 1
+DEFAULT_TASK = "harvest the apple and place it in the box"
+
+#: ArUco dictionaries OpenCV predefines (a choice, so the error lists them).
+ArucoDictionary = Literal[
+    "DICT_4X4_50", "DICT_4X4_100", "DICT_4X4_250", "DICT_4X4_1000",
+    "DICT_5X5_50", "DICT_5X5_100", "DICT_5X5_250", "DICT_5X5_1000",
+    "DICT_6X6_50", "DICT_6X6_100", "DICT_6X6_250", "DICT_6X6_1000",
+    "DICT_7X7_50", "DICT_7X7_100", "DICT_7X7_250", "DICT_7X7_1000",
+    "DICT_ARUCO_ORIGINAL", "DICT_ARUCO_MIP_36h12",
+]  # fmt: skip
+
+
+def _existing_file(value: str, info: ValidationInfo) -> str:
+    """A path relative to the session folder that must name an existing file."""
+    root = (info.context or {}).get("root")
+    if root is not None and not (Path(root) / value).is_file():
+        raise ValueError(f"file not found: '{value}' (expected a path relative to the session folder {root})")
+    return value
+
+
+InputFile = Annotated[str, AfterValidator(_existing_file)]
+Vec3 = tuple[float, float, float]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Transform(Strict):
+    """A rigid transform ``T_a_b`` (pose of frame b in frame a), written either as
+    ``translation`` + ``rotation_xyzw`` or as a 4x4 row-major ``matrix``."""
+
+    translation: Vec3 | None = None
+    rotation_xyzw: tuple[float, float, float, float] | None = None
+    matrix: tuple[tuple[float, float, float, float], ...] | None = None
+
+    @model_validator(mode="after")
+    def _one_form(self) -> "Transform":
+        if self.matrix is not None:
+            if self.translation is not None or self.rotation_xyzw is not None:
+                raise ValueError("give either 'matrix' or 'translation' + 'rotation_xyzw', not both")
+            M = np.asarray(self.matrix, dtype=float)
+            if M.shape != (4, 4):
+                raise ValueError(f"'matrix' must be 4x4, got {len(self.matrix)} rows")
+            R = M[:3, :3]
+            if not np.allclose(R.T @ R, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
+                raise ValueError("'matrix' rotation block is not a rotation (R^T R != I or det < 0)")
+            if not np.allclose(M[3], [0, 0, 0, 1]):
+                raise ValueError("'matrix' last row must be [0, 0, 0, 1]")
+        else:
+            if self.translation is None or self.rotation_xyzw is None:
+                raise ValueError("give 'translation' [x, y, z] and 'rotation_xyzw' [qx, qy, qz, qw], or 'matrix'")
+            n = float(np.linalg.norm(self.rotation_xyzw))
+            if abs(n - 1.0) > 1e-6:
+                raise ValueError(f"'rotation_xyzw' must be a unit quaternion, its norm is {n:.9f}")
+        return self
+
+    def as_matrix(self) -> np.ndarray:
+        """(4,4) float array."""
+        if self.matrix is not None:
+            return np.asarray(self.matrix, dtype=float)
+        from .geometry import transform_from_pose
+
+        return transform_from_pose(np.asarray(self.translation), np.asarray(self.rotation_xyzw))
+
+    @classmethod
+    def from_matrix(cls, T: np.ndarray) -> "Transform":
+        from .geometry import pose_from_transform
+
+        t, q = pose_from_transform(np.asarray(T, float))
+        return cls(translation=tuple(map(float, t)), rotation_xyzw=tuple(map(float, q)))
+
+
+class ImuNoise(Strict):
+    """Continuous-time noise densities (Kalibr/ORB-SLAM3 convention). Defaults are
+    UMI's GoPro values from its ORB-SLAM3 settings."""
+
+    gyro_noise_density: float = Field(1.5e-3, gt=0, description="rad/s/sqrt(Hz)")
+    accel_noise_density: float = Field(1.7e-2, gt=0, description="m/s^2/sqrt(Hz)")
+    gyro_random_walk: float = Field(5.0e-5, gt=0, description="rad/s^2/sqrt(Hz)")
+    accel_random_walk: float = Field(5.5e-3, gt=0, description="m/s^3/sqrt(Hz)")
+
+
+class Imu(Strict):
+    source: Literal["json", "gpmf"] = Field(description="imu_data.json file, or the GPMF track of the on-board MP4")
+    path: InputFile | None = None
+    rate_hz: float = Field(200.0, gt=0, description="nominal accelerometer/gyroscope rate")
+    T_imu_cam: Transform
+    time_offset_s: float = Field(0.0, description="t_imu = t_cam + time_offset_s (Kalibr's timeshift_cam_imu)")
+    noise: ImuNoise = ImuNoise()
+
+    @model_validator(mode="after")
+    def _path_for_json(self) -> "Imu":
+        if self.source == "json" and self.path is None:
+            raise ValueError("source 'json' needs 'path' to an imu_data.json")
+        return self
+
+
+class Onboard(Strict):
+    video: InputFile
+    intrinsics: InputFile = Field(description="OpenImuCameraCalibrator FISHEYE JSON, at any resolution")
+    imu: Imu
+    #: Polygons to ignore when detecting markers, in UMI's canonical coordinates
+    #: (pixels divided by the image height, origin at the image centre).
+    mask_polygons: list[list[tuple[float, float]]] = []
+
+
+class Marker(Strict):
+    id: int = Field(ge=0)
+    size_m: float = Field(gt=0, description="black-square edge length in metres")
+
+
+class BodyMarker(Marker):
+    group: Literal["cube", "lateral"]
+    T_cam_marker: Transform
+
+
+class Gripper(Strict):
+    dictionary: ArucoDictionary = "DICT_4X4_50"
+    left_finger: Marker = Marker(id=0, size_m=0.016)
+    right_finger: Marker = Marker(id=1, size_m=0.016)
+    finger_nominal_depth_m: float = Field(0.072, gt=0, description="UMI get_gripper_width nominal_z")
+    finger_depth_tolerance_m: float = Field(0.008, gt=0, description="UMI get_gripper_width z_tolerance")
+    body_markers: list[BodyMarker] = []
+    tcp_offset_m: Vec3 = Field(description="TCP position in the on-board camera frame")
+
+
+class TagMount(Strict):
+    id: int = Field(ge=0)
+    size_m: float = Field(gt=0, description="tag36h11 black-border edge length in metres")
+    T_tag_cam: Transform
+
+
+class ExternalCamera(Strict):
+    video: InputFile
+    intrinsics: InputFile = Field(description="pinhole + OpenCV distortion JSON")
+    tag: TagMount
+
+
+class Thresholds(Strict):
+    max_gripper_width_m: float = Field(gt=0)
+    max_fruit_size_m: float = Field(gt=0)
+    storage_leave_distance_m: float = Field(gt=0)
+
+    @model_validator(mode="after")
+    def _sizes(self) -> "Thresholds":
+        if self.max_fruit_size_m >= self.max_gripper_width_m:
+            raise ValueError(
+                f"max_fruit_size_m ({self.max_fruit_size_m}) must be smaller than "
+                f"max_gripper_width_m ({self.max_gripper_width_m})"
+            )
+        return self
+
+
+class GroundTruth(Strict):
+    trajectory: InputFile | None = None
+    events: InputFile | None = None
+    rig: InputFile | None = None
+    gripper_width: InputFile | None = None
+    imu: InputFile | None = None
+
+
+class SessionConfig(Strict):
+    format_version: Literal[1] = FORMAT_VERSION
+    name: str = "session"
+    task: str = DEFAULT_TASK
+    onboard: Onboard
+    gripper: Gripper
+    storage_marker: Marker
+    external_cameras: dict[str, ExternalCamera]
+    thresholds: Thresholds
+    groundtruth: GroundTruth | None = None
+    output_dir: str = "output"
+
+    @field_validator("external_cameras")
+    @classmethod
+    def _camera_names(cls, cams: dict[str, ExternalCamera]) -> dict[str, ExternalCamera]:
+        if "cam0" not in cams:
+            raise ValueError("needs a camera named 'cam0': the tag under it defines the world frame")
+        for name in cams:
+            if not (name.startswith("cam") and name[3:].isdigit()):
+                raise ValueError(f"camera name '{name}' must be cam0, cam1, ...")
+        tag_ids = [c.tag.id for c in cams.values()]
+        if len(set(tag_ids)) != len(tag_ids):
+            raise ValueError(f"tag ids must differ between cameras, got {tag_ids}")
+        return cams
+
+    @model_validator(mode="after")
+    def _unique_marker_ids(self) -> "SessionConfig":
+        seen: dict[int, str] = {}
+        named = [("gripper.left_finger", self.gripper.left_finger.id), ("gripper.right_finger", self.gripper.right_finger.id)]
+        named += [(f"gripper.body_markers[{i}]", m.id) for i, m in enumerate(self.gripper.body_markers)]
+        named += [("storage_marker", self.storage_marker.id)]
+        for where, mid in named:
+            if mid in seen:
+                raise ValueError(f"ArUco id {mid} is used twice: by {seen[mid]} and by {where}")
+            seen[mid] = where
+        return self
+
+
+def _format_error(source: str, err: ValidationError) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
+    msg = first["msg"].removeprefix("Value error, ")
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key"
+    elif first["type"] == "missing":
+        msg = "required field is missing"
+    more = len(err.errors()) - 1
+    return f"{source}: {loc}: {msg}" + (f" (and {more} more problem{'s' * (more > 1)})" if more else "")
+
+
+def validate_config(data: object, root: Path | None, source: str = "session.yaml") -> SessionConfig:
+    """Validate a parsed session.yaml. ``root`` is the session folder the relative
+    paths are checked against (None skips the file checks)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping at the top level, got {type(data).__name__}")
+    try:
+        return SessionConfig.model_validate(data, context={"root": root})
+    except ValidationError as e:
+        raise ConfigError(_format_error(source, e)) from None
+
+
+@dataclass(frozen=True)
+class Session:
+    """A loaded session: the validated configuration and the folder it lives in."""
+
+    root: Path
+    config: SessionConfig
+
+    def path(self, relative: str) -> Path:
+        return self.root / relative
+
+    @property
+    def output(self) -> Path:
+        return self.root / self.config.output_dir
+
+    def onboard_camera(self, width: int, height: int):
+        """The on-board fisheye at the video's resolution (scaled as UMI does)."""
+        from .formats import read_openicc_intrinsics
+
+        return read_openicc_intrinsics(self.path(self.config.onboard.intrinsics)).scaled(width, height)
+
+    def external_camera(self, name: str):
+        from .formats import read_pinhole_intrinsics
+
+        return read_pinhole_intrinsics(self.path(self.config.external_cameras[name].intrinsics))
+
+
+def load_session(path: str | Path) -> Session:
+    """Load and validate ``SESSION/session.yaml`` (``path`` is the folder or the file),
+    including the calibration files it points to."""
+    from .formats import read_openicc_intrinsics, read_pinhole_intrinsics, read_yaml
+
+    p = Path(path)
+    file = p / "session.yaml" if p.is_dir() else p
+    if not file.is_file():
+        raise ConfigError(f"{file}: no session.yaml found (run 'agrumi simulate' or 'agrumi init' to make one)")
+    cfg = validate_config(read_yaml(file), file.parent, str(file))
+    session = Session(root=file.parent, config=cfg)
+    read_openicc_intrinsics(session.path(cfg.onboard.intrinsics))
+    for cam in cfg.external_cameras.values():
+        read_pinhole_intrinsics(session.path(cam.intrinsics))
+    return session

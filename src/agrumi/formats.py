@@ -1,0 +1,290 @@
+"""Every file format agrumi reads or writes, in one place.
+
+Readers raise ``FormatError`` with one line naming the file, the field (or the
+line) and what was expected. Writers are atomic: they write a temporary file
+beside the target and rename it, so a crash never leaves a partial output.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import yaml
+
+from .camera import FisheyeCamera, PinholeCamera
+from .errors import FormatError
+from .imu import ImuData, ImuStream
+
+
+# -- atomic writing -----------------------------------------------------------------
+@contextlib.contextmanager
+def atomic_path(target: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``target``; rename it onto ``target`` when the
+    block succeeds, delete it when it fails."""
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, target)
+    except BaseException:
+        tmp_path.unlink(missing_ok=True)
+        raise
+
+
+def write_text(path: str | Path, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def read_json(path: str | Path) -> Any:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FormatError(f"{path}: file not found") from None
+    except json.JSONDecodeError as e:
+        raise FormatError(f"{path}: line {e.lineno}: not valid JSON ({e.msg})") from None
+
+
+def read_yaml(path: str | Path) -> Any:
+    path = Path(path)
+    try:
+        return yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise FormatError(f"{path}: file not found") from None
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f"line {mark.line + 1}: " if mark is not None else ""
+        raise FormatError(f"{path}: {where}not valid YAML ({getattr(e, 'problem', e)})") from None
+
+
+def write_yaml(path: str | Path, obj: Any, header: str = "") -> None:
+    write_text(path, header + yaml.safe_dump(obj, sort_keys=False, default_flow_style=None, width=120))
+
+
+def _field(path: Path, data: dict, key: str, kind: type | tuple = (int, float)) -> Any:
+    if not isinstance(data, dict) or key not in data:
+        raise FormatError(f"{path}: field '{key}' is missing")
+    value = data[key]
+    if kind is not None and (not isinstance(value, kind) or isinstance(value, bool)):
+        raise FormatError(f"{path}: field '{key}' must be {_kind_name(kind)}, got {value!r}")
+    return value
+
+
+def _kind_name(kind: type | tuple) -> str:
+    return "a number" if kind == (int, float) else getattr(kind, "__name__", str(kind))
+
+
+# -- intrinsics ---------------------------------------------------------------------
+def read_openicc_intrinsics(path: str | Path) -> FisheyeCamera:
+    """OpenImuCameraCalibrator's camera JSON (``intrinsic_type: FISHEYE``), read as UMI
+    does: Kannala-Brandt with 4 coefficients, fx = fy = focal_length."""
+    path = Path(path)
+    data = read_json(path)
+    kind = _field(path, data, "intrinsic_type", str)
+    if kind != "FISHEYE":
+        raise FormatError(f"{path}: field 'intrinsic_type' must be 'FISHEYE' (Kannala-Brandt), got {kind!r}")
+    intr = _field(path, data, "intrinsics", dict)
+    f = _field(path, intr, "focal_length")
+    return FisheyeCamera(
+        width=int(_field(path, data, "image_width")),
+        height=int(_field(path, data, "image_height")),
+        fx=float(f),
+        fy=float(f),
+        cx=float(_field(path, intr, "principal_pt_x")),
+        cy=float(_field(path, intr, "principal_pt_y")),
+        k=tuple(float(_field(path, intr, f"radial_distortion_{i}")) for i in range(1, 5)),
+    )
+
+
+def write_openicc_intrinsics(path: str | Path, cam: FisheyeCamera, fps: float) -> None:
+    write_json(
+        path,
+        {
+            "final_reproj_error": 0.0,
+            "fps": fps,
+            "image_height": cam.height,
+            "image_width": cam.width,
+            "intrinsic_type": "FISHEYE",
+            "intrinsics": {
+                "aspect_ratio": cam.fy / cam.fx,
+                "focal_length": cam.fx,
+                "principal_pt_x": cam.cx,
+                "principal_pt_y": cam.cy,
+                **{f"radial_distortion_{i + 1}": cam.k[i] for i in range(4)},
+                "skew": 0.0,
+            },
+            "nr_calib_images": 0,
+            "stabelized": False,
+        },
+    )
+
+
+def read_pinhole_intrinsics(path: str | Path) -> PinholeCamera:
+    """agrumi's pinhole JSON: ``model: pinhole-opencv``, image size, fx fy cx cy and
+    ``distortion`` [k1, k2, p1, p2, k3] (docs/session-format.md)."""
+    path = Path(path)
+    data = read_json(path)
+    model = _field(path, data, "model", str)
+    if model != "pinhole-opencv":
+        raise FormatError(f"{path}: field 'model' must be 'pinhole-opencv', got {model!r}")
+    dist = _field(path, data, "distortion", list)
+    if len(dist) != 5 or not all(isinstance(d, (int, float)) for d in dist):
+        raise FormatError(f"{path}: field 'distortion' must be 5 numbers [k1, k2, p1, p2, k3], got {dist!r}")
+    return PinholeCamera(
+        width=int(_field(path, data, "image_width")),
+        height=int(_field(path, data, "image_height")),
+        fx=float(_field(path, data, "fx")),
+        fy=float(_field(path, data, "fy")),
+        cx=float(_field(path, data, "cx")),
+        cy=float(_field(path, data, "cy")),
+        dist=tuple(float(d) for d in dist),
+    )
+
+
+def write_pinhole_intrinsics(path: str | Path, cam: PinholeCamera) -> None:
+    write_json(
+        path,
+        {
+            "model": "pinhole-opencv",
+            "image_width": cam.width,
+            "image_height": cam.height,
+            "fx": cam.fx,
+            "fy": cam.fy,
+            "cx": cam.cx,
+            "cy": cam.cy,
+            "distortion": list(cam.dist),
+        },
+    )
+
+
+# -- IMU: gopro-telemetry layout (UMI's imu_data.json) ---------------------------------
+def write_imu_json(path: str | Path, imu: ImuData, fps: float, start: _dt.datetime) -> None:
+    """``imu_data.json`` as gopro-telemetry writes it and UMI's ORB-SLAM3 reads it:
+    ``["1"]["streams"]["ACCL"|"GYRO"]["samples"][i] = {value, cts (ms), date}``."""
+
+    def stream(s: ImuStream, name: str, units: str) -> dict:
+        samples = [
+            {
+                "value": [round(float(v), 9) for v in val],
+                "cts": round(float(t) * 1e3, 6),
+                "date": (start + _dt.timedelta(seconds=float(t))).isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+            }
+            for t, val in zip(s.t_s, s.values)
+        ]
+        return {"samples": samples, "name": name, "units": units}
+
+    obj = {
+        "1": {
+            "streams": {
+                "ACCL": stream(imu.accel, "Accelerometer", "m/s2"),
+                "GYRO": stream(imu.gyro, "Gyroscope", "rad/s"),
+            },
+            "device name": "agrumi simulator",
+        },
+        "frames/second": fps,
+    }
+    write_text(path, json.dumps(obj, separators=(",", ":")) + "\n")
+
+
+def read_imu_json(path: str | Path) -> ImuData:
+    """Read an ``imu_data.json`` (gopro-telemetry layout). Times are cts / 1000 on the
+    IMU clock; samples are sorted by time as ORB-SLAM3's reader sorts them."""
+    path = Path(path)
+    data = read_json(path)
+    streams = {}
+    for name in ("ACCL", "GYRO"):
+        try:
+            samples = data["1"]["streams"][name]["samples"]
+        except (KeyError, TypeError):
+            raise FormatError(f"{path}: field '1.streams.{name}.samples' is missing") from None
+        if not samples:
+            raise FormatError(f"{path}: field '1.streams.{name}.samples' is empty")
+        try:
+            t = np.array([s["cts"] for s in samples], dtype=float) / 1e3
+            v = np.array([s["value"][:3] for s in samples], dtype=float)
+        except (KeyError, TypeError, ValueError, IndexError):
+            raise FormatError(f"{path}: '1.streams.{name}.samples' entries need 'cts' (ms) and a 3-element 'value'") from None
+        if v.shape != (len(t), 3):
+            raise FormatError(f"{path}: '1.streams.{name}.samples' values must have 3 elements")
+        order = np.argsort(t, kind="stable")
+        streams[name] = ImuStream(t[order], v[order])
+    return ImuData(accel=streams["ACCL"], gyro=streams["GYRO"])
+
+
+# -- trajectories ---------------------------------------------------------------------
+def write_tum(path: str | Path, t_s: np.ndarray, xyz: np.ndarray, quat_xyzw: np.ndarray, header: str = "") -> None:
+    """TUM trajectory: one line ``t x y z qx qy qz qw`` per pose."""
+    rows = np.column_stack([t_s, xyz, quat_xyzw])
+    lines = [f"# {h}" for h in header.splitlines()] + [" ".join(f"{v:.9f}" for v in row) for row in rows]
+    write_text(path, "\n".join(lines) + "\n")
+
+
+def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t (N,), xyz (N,3), quat_xyzw (N,4)) of a TUM file; '#' lines are comments."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise FormatError(f"{path}: file not found") from None
+    rows = []
+    for i, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        parts = s.replace(",", " ").split()
+        if len(parts) != 8:
+            raise FormatError(f"{path}: line {i}: expected 8 values 't x y z qx qy qz qw', got {len(parts)}")
+        try:
+            rows.append([float(p) for p in parts])
+        except ValueError:
+            raise FormatError(f"{path}: line {i}: not a number in {s!r}") from None
+    if not rows:
+        raise FormatError(f"{path}: no poses")
+    a = np.array(rows)
+    return a[:, 0], a[:, 1:4], a[:, 4:8]
+
+
+def write_csv(path: str | Path, header: list[str], rows: np.ndarray, fmt: str = "%.9g") -> None:
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, rows, delimiter=",", header=",".join(header), comments="", fmt=fmt)
+
+
+def read_csv(path: str | Path, required: list[str]) -> dict[str, np.ndarray]:
+    """A numeric CSV with a header line, as a dict of columns."""
+    path = Path(path)
+    try:
+        with open(path) as f:
+            header = f.readline().strip().split(",")
+    except FileNotFoundError:
+        raise FormatError(f"{path}: file not found") from None
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise FormatError(f"{path}: line 1: missing column(s) {missing}, header is {header}")
+    try:
+        a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    except ValueError as e:
+        raise FormatError(f"{path}: not a numeric CSV ({e})") from None
+    return {name: a[:, i] for i, name in enumerate(header)}

@@ -1,0 +1,228 @@
+"""Rendering of the static external cameras (pinhole with radial distortion).
+
+The static scene is ray cast once per camera into an undistorted canvas. Each
+frame then paints the moving things on top, farthest first: the gripper with its
+body markers (textured quads by homography), the operator's hand and arm and
+the apples. Motion blur averages several such paintings over the exposure;
+hanging foliage sways in front of the lens; the final remap applies the lens
+distortion, then brightness drift and sensor noise.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..camera import PinholeCamera
+from ..geometry import invert
+from . import scene as sc
+from .motion import Motion
+from .onboard import add_sensor_noise, brightness
+from .raycast import Canvas, Rays, cast_quad, cast_sphere, quad_shade, sky
+
+
+class ExternalRenderer:
+    def __init__(self, rig: sc.ExternalRig, scene: sc.Scene, motion: Motion, clock_offset: float, seed: int,
+                 blackouts: list[tuple[float, float]] | None = None):
+        self.rig, self.scene, self.motion, self.seed = rig, scene, motion, seed
+        self.clock_offset = clock_offset
+        self.blackouts = blackouts or []
+        cam = rig.camera
+        self.cam = cam
+        # Where each distorted output pixel comes from in an undistorted canvas,
+        # padded so that barrel distortion's corners stay inside it.
+        yy, xx = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
+        b = cam.unproject(np.stack([xx.ravel(), yy.ravel()], 1))
+        xy = b[:, :2] / b[:, 2:3]
+        u = cam.fx * xy[:, 0] + cam.cx
+        v = cam.fy * xy[:, 1] + cam.cy
+        self.pad = int(np.ceil(max(-u.min(), -v.min(), u.max() - cam.width, v.max() - cam.height, 0))) + 4
+        self.map_x = (u + self.pad).reshape(cam.height, cam.width).astype(np.float32)
+        self.map_y = (v + self.pad).reshape(cam.height, cam.width).astype(np.float32)
+        self.K = np.array([[cam.fx, 0, cam.cx + self.pad], [0, cam.fy, cam.cy + self.pad], [0, 0, 1.0]])
+        self.W, self.H = cam.width + 2 * self.pad, cam.height + 2 * self.pad
+        self.T_C_S = invert(rig.T_S_cam)
+        self.background = np.clip(self._background(), 0, 255).astype(np.uint8)
+        rng = np.random.default_rng([seed, 200 + rig.tag_id])
+        self.foliage, self.foliage_alpha = self._hanging_foliage(rng)
+        self.sway = rng.uniform(0, 2 * np.pi, 2)
+        self.phases = rng.uniform(0, 2 * np.pi, 2)
+        self.body = sc.body_markers()
+        self.body_quads = [sc.aruco_quad(m.T_C_marker, m.id, m.size, cell_px=10) for m in self.body]
+        self.flat_parts = self._gripper_parts()
+
+    # -- static parts ---------------------------------------------------------------------
+    def _background(self) -> np.ndarray:
+        yy, xx = np.mgrid[0 : self.H, 0 : self.W].astype(np.float32)
+        d = np.stack([(xx - self.K[0, 2]) / self.K[0, 0], (yy - self.K[1, 2]) / self.K[1, 1], np.ones_like(xx)], -1)
+        d /= np.linalg.norm(d, axis=2, keepdims=True)
+        R, p = self.rig.T_S_cam[:3, :3], self.rig.T_S_cam[:3, 3]
+        rays = Rays.rotated(d, R)
+        canvas = Canvas(self.H, self.W, sky(rays))
+        win = (0, self.H, 0, self.W)
+        others = [q for q in self.scene.tag_quads if not q.name.endswith(str(self.rig.tag_id))]
+        for q in self.scene.quads + others:
+            cast_quad(canvas, rays, win, p, q, quad_shade(q))
+        return canvas.color
+
+    def _hanging_foliage(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Leaves hanging in front of the lens: an RGBA layer in output pixels,
+        denser at the top (cam1, low under the trees, gets the most)."""
+        W, H = self.cam.width, self.cam.height
+        img = np.zeros((H, W, 3), np.uint8)
+        mask = np.zeros((H, W), np.uint8)
+        n = int(rng.integers(18, 30)) if self.rig.tag_id == 1 else int(rng.integers(6, 12))
+        for _ in range(n):
+            c = (int(rng.uniform(0, W)), int(H * rng.uniform(0, 1) ** 2.2))
+            for _ in range(int(rng.integers(4, 10))):
+                cc = (c[0] + int(rng.normal(0, 30)), c[1] + int(rng.normal(0, 25)))
+                ax = (int(rng.uniform(18, 45)), int(rng.uniform(7, 16)))
+                ang = float(rng.uniform(0, 180))
+                col = tuple(int(x) for x in (rng.uniform(25, 60), rng.uniform(60, 120), rng.uniform(15, 40)))
+                cv2.ellipse(img, cc, ax, ang, 0, 360, col, -1, cv2.LINE_AA)
+                cv2.ellipse(mask, cc, ax, ang, 0, 360, 255, -1, cv2.LINE_AA)
+        # out of focus: they are a few tens of centimetres from the lens
+        img = cv2.GaussianBlur(img, (0, 0), 2.5)
+        alpha = cv2.GaussianBlur(mask, (0, 0), 2.5)
+        return img, alpha
+
+    def _gripper_parts(self) -> list[tuple[np.ndarray, tuple[int, int, int]]]:
+        """Flat-shaded boxes of the gripper in the camera frame C, as 4-point faces."""
+        def box(center, half, color):
+            c, h = np.asarray(center, float), np.asarray(half, float)
+            faces = []
+            for axis in range(3):
+                for sign in (-1, 1):
+                    n = np.zeros(3)
+                    n[axis] = sign
+                    a1, a2 = [i for i in range(3) if i != axis]
+                    e1, e2 = np.zeros(3), np.zeros(3)
+                    e1[a1], e2[a2] = h[a1], h[a2]
+                    fc = c + n * h[axis]
+                    faces.append((np.stack([fc - e1 - e2, fc + e1 - e2, fc + e1 + e2, fc - e1 + e2]), n, color))
+            return faces
+
+        parts = []
+        parts += box([0, 0, -0.005], [0.035, 0.026, 0.022], (20, 20, 22))  # the GoPro
+        parts += box([0, -0.09, -0.06], [0.039, 0.039, 0.039], (170, 170, 175))  # marker cube
+        parts += box([0, 0.035, 0.02], [0.06, 0.012, 0.05], (45, 45, 50))  # housing
+        for sign in (-1, 1):
+            parts += box([sign * 0.085, 0.02, -0.07], [0.025, 0.012, 0.028], (160, 160, 165))  # lateral piece
+            parts += box([0, 0.09, -0.06], [0.015, 0.05, 0.015], (40, 40, 45))  # handle
+        return parts
+
+    # -- moving parts ---------------------------------------------------------------------
+    def _project(self, pts_S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pc = pts_S @ self.T_C_S[:3, :3].T + self.T_C_S[:3, 3]
+        z = pc[:, 2]
+        ok = z > 0.05
+        uv = (pc[:, :2] / np.where(ok, z, 1.0)[:, None]) * [self.K[0, 0], self.K[1, 1]] + self.K[:2, 2]
+        return uv, ok
+
+    def _paint(self, img: np.ndarray, t: float) -> None:
+        p, R = self.motion.camera_pose(np.array([t]))
+        T_S_C = np.eye(4)
+        T_S_C[:3, :3], T_S_C[:3, 3] = R[0], p[0]
+        eye = self.rig.T_S_cam[:3, 3]
+        items = []  # (distance, kind, payload)
+        for q in self.body_quads:
+            qs = q.transformed(T_S_C)
+            c = qs.corners().mean(0)
+            if np.dot(qs.normal, eye - c) > 0:
+                items.append((np.linalg.norm(c - eye) - 0.002, "tex", qs))
+        for pts, n, color in self.flat_parts:
+            ps = pts @ T_S_C[:3, :3].T + T_S_C[:3, 3]
+            ns = T_S_C[:3, :3] @ n
+            c = ps.mean(0)
+            if np.dot(ns, eye - c) > 0:
+                shade = 0.6 + 0.4 * max(0.0, float(np.dot(ns, [0.35, -0.45, 0.82])))
+                items.append((np.linalg.norm(c - eye), "flat", (ps, tuple(x * shade for x in color))))
+        # the operator's hand round the handle and the forearm behind it
+        hand = T_S_C[:3, :3] @ np.array([0.0, 0.12, -0.07]) + T_S_C[:3, 3]
+        elbow = T_S_C[:3, :3] @ np.array([0.04, 0.30, -0.33]) + T_S_C[:3, 3]
+        items.append((np.linalg.norm(elbow - eye), "limb", (elbow, hand, 0.035, (150, 110, 90))))
+        items.append((np.linalg.norm(hand - eye), "ball", (hand, 0.048, (205, 150, 125))))
+        for task in self.motion.tasks:
+            a = self.scene.apples[task.apple]
+            if t < task.contact_time:
+                items.append((np.linalg.norm(a.center - eye), "ball", (a.center, a.radius, tuple(a.color))))
+            elif t < task.open_time:
+                c = T_S_C[:3, :3] @ sc.TCP_OFFSET + T_S_C[:3, 3]
+                items.append((np.linalg.norm(c - eye), "ball", (c, a.radius, tuple(a.color))))
+        for _, kind, payload in sorted(items, key=lambda x: -x[0]):
+            if kind == "tex":
+                self._paint_quad(img, payload)
+            elif kind == "flat":
+                uv, ok = self._project(payload[0])
+                if ok.all():
+                    cv2.fillConvexPoly(img, np.round(uv * 16).astype(np.int32), payload[1], cv2.LINE_AA, shift=4)
+            elif kind == "ball":
+                c, r, color = payload
+                uv, ok = self._project(np.array([c]))
+                if ok[0]:
+                    d = np.linalg.norm(c - eye)
+                    cv2.circle(img, tuple(np.round(uv[0] * 16).astype(int)), int(16 * self.K[0, 0] * r / d), color, -1, cv2.LINE_AA, shift=4)
+            else:
+                a, b, r, color = payload
+                uv, ok = self._project(np.array([a, b]))
+                if ok.all():
+                    d = np.linalg.norm((a + b) / 2 - eye)
+                    th = max(1, int(2 * self.K[0, 0] * r / d))
+                    cv2.line(img, tuple(np.round(uv[0]).astype(int)), tuple(np.round(uv[1]).astype(int)), color, th, cv2.LINE_AA)
+
+    def _paint_quad(self, img: np.ndarray, q: sc.Quad) -> None:
+        uv, ok = self._project(q.corners())
+        if not ok.all():
+            return
+        x0, y0 = np.maximum(np.floor(uv.min(0)).astype(int) - 1, 0)
+        x1, y1 = np.minimum(np.ceil(uv.max(0)).astype(int) + 2, [self.W, self.H])
+        if x0 >= x1 or y0 >= y1:
+            return
+        th, tw = q.texture.shape[:2]
+        src = np.array([[0, 0], [tw, 0], [tw, th], [0, th]], np.float32) - 0.5
+        Hm = cv2.getPerspectiveTransform(src, (uv - [x0, y0]).astype(np.float32) - 0.5)
+        roi = img[y0:y1, x0:x1]
+        shade = 0.55 + 0.45 * max(0.0, float(np.dot(q.normal, [0.35, -0.45, 0.82])))
+        tex = cv2.multiply(q.texture, (shade, shade, shade, 0))
+        cv2.warpPerspective(tex, Hm, (x1 - x0, y1 - y0), dst=roi, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
+
+    def _speed_px(self, t: float, exposure: float) -> float:
+        pts = np.array([m.T_C_marker[:3, 3] for m in self.body])
+        out = []
+        for tt in (t - exposure / 2, t + exposure / 2):
+            p, R = self.motion.camera_pose(np.array([tt]))
+            out.append(self._project(pts @ R[0].T + p[0])[0])
+        return float(np.max(np.linalg.norm(out[1] - out[0], axis=1)))
+
+    def session_time(self, index: int) -> float:
+        """Session time of frame ``index``: camera time index / fps plus the clock offset."""
+        return index / self.fps + self.clock_offset
+
+    fps = 30.0
+
+    def render(self, index: int) -> np.ndarray:
+        t = self.session_time(index)
+        E = self.rig.exposure_s
+        n = int(np.clip(np.ceil(self._speed_px(t, E) / 1.5), 1, 8))
+        taus = [t] if n == 1 else list(t + E * (np.arange(n) / (n - 1) - 0.5))
+        img = self.background.copy()
+        self._paint(img, taus[0])
+        if n > 1:
+            acc = img.astype(np.float32)
+            for tau in taus[1:]:
+                sub = self.background.copy()
+                self._paint(sub, tau)
+                acc += sub
+            img = cv2.convertScaleAbs(acc, alpha=1.0 / n)
+        img = cv2.remap(img, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        # leaves in front of the lens sway in the wind by a few pixels
+        dx, dy = 3.0 * np.sin(2 * np.pi * 0.4 * t + self.sway[0]), 2.0 * np.sin(2 * np.pi * 0.27 * t + self.sway[1])
+        M = np.float32([[1, 0, dx], [0, 1, dy]])
+        size = (self.cam.width, self.cam.height)
+        fol = cv2.warpAffine(self.foliage, M, size).astype(np.float32)
+        alpha = cv2.warpAffine(self.foliage_alpha, M, size).astype(np.float32) * np.float32(1 / 255)
+        img = cv2.blendLinear(img.astype(np.float32), fol, 1.0 - alpha, alpha)
+        if any(a <= t < b for a, b in self.blackouts):
+            img = img * np.float32(0.08) + np.float32(25.0)  # something right in front of the lens
+        img *= np.float32(brightness(np.array([t]), self.phases)[0])
+        return add_sensor_noise(img, np.random.default_rng([self.seed, 11 + self.rig.tag_id, index]))

@@ -1,0 +1,47 @@
+"""Simulator presets: what differs between a quick test session and the paper's."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    n_tasks: int
+    onboard_size: tuple[int, int]  # (width, height)
+    onboard_fps: float
+    external_size: tuple[int, int]
+    external_fps: float
+    n_external: int = 2
+    #: seconds of each "all external cameras blind" window and its period (0: none)
+    blackout_s: float = 0.0
+    blackout_period_s: float = 0.0
+    #: a factor on how long each motion phase lasts (1 = the paper's pace)
+    pace: float = 1.0
+
+
+PRESETS: dict[str, Preset] = {
+    # About 15 s with 2 apples at small resolutions: what the tests render.
+    "quick": Preset("quick", 2, (480, 360), 60.0, (800, 450), 30.0, pace=0.9),
+    # The paper's experiment: 3 apples; on-board 960x720 at 60 fps (UMI's SLAM
+    # resolution), externals 1280x720 at 30 fps.
+    "paper": Preset("paper", 3, (960, 720), 60.0, (1280, 720), 30.0),
+}
+
+
+def get_preset(name: str, n_tasks: int | None = None, n_external: int | None = None) -> Preset:
+    from ..errors import InputError
+
+    if name not in PRESETS:
+        raise InputError(f"unknown preset '{name}', expected one of {sorted(PRESETS)}")
+    p = PRESETS[name]
+    if n_tasks is not None:
+        if n_tasks < 1:
+            raise InputError(f"--tasks must be at least 1, got {n_tasks}")
+        p = replace(p, n_tasks=n_tasks)
+    if n_external is not None:
+        if n_external < 2:
+            raise InputError(f"--cameras must be at least 2 (each camera must see another's tag), got {n_external}")
+        p = replace(p, n_external=n_external)
+    return p

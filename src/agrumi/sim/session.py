@@ -1,0 +1,308 @@
+"""``simulate``: write a complete session folder with its ground truth.
+
+The session is read by the pipeline exactly as a real one is. Rendering runs
+frame-parallel on every core (forked workers, each frame seeded by its index,
+so the output does not depend on the number of workers).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import multiprocessing as mp
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .. import __version__, formats
+from ..camera import UMI_GOPRO_2_7K
+from ..config import ImuNoise, Transform, validate_config
+from ..errors import InputError
+from ..geometry import invert
+from ..imu import GRAVITY_M_S2, UMI_GOPRO_T_IMU_CAM
+from ..progress import ProgressFn, no_progress
+from ..video import VideoWriter
+from . import scene as sc
+from .external import ExternalRenderer
+from .imu_synth import synthesize_imu
+from .motion import LEAVE_DISTANCE, MAX_FRUIT_SIZE, Motion, generate_motion
+from .onboard import OnboardRenderer
+from .presets import Preset, get_preset
+
+_RENDERERS: dict = {}  # what forked workers render from
+
+
+def _render_one(job: tuple[str, int]) -> np.ndarray:
+    name, index = job
+    return _RENDERERS[name].render(index)
+
+
+@dataclass
+class VideoJob:
+    name: str  # progress label and key
+    renderer: object  # has .cam (width, height) and .render(index)
+    n_frames: int
+    path: Path
+    fps: float
+    crf: int = 18
+    preset: str = "superfast"
+
+
+def _render_videos(jobs: list[VideoJob], progress: ProgressFn, workers: int) -> None:
+    """Render several videos at once: frames of all of them, interleaved in
+    proportion to their lengths, go to one pool of forked workers, and the main
+    process encodes each as it arrives (in order per video)."""
+    global _RENDERERS
+    _RENDERERS = {j.name: j.renderer for j in jobs}
+    order = sorted(((i / j.n_frames, k, i) for k, j in enumerate(jobs) for i in range(j.n_frames)))
+    tasks = [(jobs[k].name, i) for _, k, i in order]
+    writers = {j.name: VideoWriter(j.path, j.renderer.cam.width, j.renderer.cam.height, j.fps, j.crf, j.preset) for j in jobs}
+    done = {j.name: 0 for j in jobs}
+    total = {j.name: j.n_frames for j in jobs}
+    pool = mp.get_context("fork").Pool(workers) if workers > 1 else None
+    try:
+        frames = pool.imap(_render_one, tasks, chunksize=4) if pool else map(_render_one, tasks)
+        for (name, _), frame in zip(tasks, frames):
+            writers[name].write(frame)
+            done[name] += 1
+            progress(name, done[name], total[name])
+        for w in writers.values():
+            w.close()
+    except BaseException:
+        for w in writers.values():
+            w.abort()
+        raise
+    finally:
+        if pool is not None:
+            pool.terminate()
+        _RENDERERS = {}
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    path: Path
+    duration_s: float
+    n_tasks: int
+    onboard_frames: int
+    external_frames: dict[str, int]
+
+
+def _crossing(t: np.ndarray, f: np.ndarray, start: float, above: bool) -> float:
+    """First time >= start where f crosses 0 upwards (above) or downwards."""
+    m = t >= start
+    tt, ff = t[m], f[m]
+    idx = np.nonzero(ff > 0)[0] if above else np.nonzero(ff < 0)[0]
+    if len(idx) == 0:
+        return float("nan")
+    i = idx[0]
+    if i == 0:
+        return float(tt[0])
+    return float(tt[i - 1] + (tt[i] - tt[i - 1]) * ff[i - 1] / (ff[i - 1] - ff[i]))
+
+
+def ground_truth_events(motion: Motion, scene: sc.Scene, fps: float) -> list[dict]:
+    """Task boundaries as the paper defines them, from the true signals."""
+    t = np.arange(0.0, motion.duration, 1e-3)
+    w = motion.width(t)
+    p, _ = motion.camera_pose(t)
+    dist = np.linalg.norm(p - scene.T_S_storage[:3, 3], axis=1)
+    tasks, start = [], 0.0
+    for task in motion.tasks:
+        grasp = _crossing(t, w - MAX_FRUIT_SIZE, start, above=False)
+        release = _crossing(t, w - MAX_FRUIT_SIZE, grasp, above=True)
+        end = _crossing(t, dist - LEAVE_DISTANCE, release, above=True)
+        a = scene.apples[task.apple]
+        tasks.append(
+            {
+                "index": task.index,
+                "start_time": start,
+                "grasp_time": grasp,
+                "release_time": release,
+                "end_time": end,
+                "start_frame": int(np.ceil(start * fps - 1e-9)),
+                "end_frame": int(np.ceil(end * fps - 1e-9)),
+                "contact_time": task.contact_time,
+                "open_time": task.open_time,
+                "apple_diameter_m": 2 * a.radius,
+                "twist_angle_deg": task.twist_angle_deg,
+                "twist_peak_rad_s": task.twist_peak_rad_s,
+            }
+        )
+        start = end
+    return tasks
+
+
+def simulate(
+    out_dir: str | Path,
+    preset: str | Preset = "quick",
+    seed: int = 0,
+    n_tasks: int | None = None,
+    n_external: int | None = None,
+    overwrite: bool = False,
+    workers: int | None = None,
+    progress: ProgressFn = no_progress,
+) -> SimulationResult:
+    """Render a session into ``out_dir`` (written to a temporary folder beside it,
+    renamed at the end). The same arguments give the same files."""
+    p = preset if isinstance(preset, Preset) else get_preset(preset, n_tasks, n_external)
+    out = Path(out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        raise InputError(f"{out}: already exists and is not empty (pass --overwrite to replace it)")
+    workers = workers or len(os.sched_getaffinity(0))
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    # One OpenCV thread while we fork workers: the workers fill the cores, and
+    # a forked child must not inherit a thread pool whose threads it lacks.
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        result = _write_session(tmp, p, seed, workers, progress)
+        if out.exists():
+            trash = out.parent / f".{out.name}.old-{os.getpid()}"
+            out.rename(trash)
+            tmp.rename(out)
+            shutil.rmtree(trash)
+        else:
+            tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        cv2.setNumThreads(threads)
+    return SimulationResult(out, result.duration_s, result.n_tasks, result.onboard_frames, result.external_frames)
+
+
+def _T(T: np.ndarray) -> dict:
+    return Transform.from_matrix(T).model_dump(exclude_none=True)
+
+
+def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: ProgressFn) -> SimulationResult:
+    rng = np.random.default_rng(seed)
+    scene = sc.build_scene(rng, p.n_tasks, p.external_size, p.n_external)
+    motion = generate_motion(rng, scene, p)
+    T_W_S = invert(scene.T_S_W)
+    noise = ImuNoise()
+    imu, imu_truth = synthesize_imu(rng, motion, UMI_GOPRO_T_IMU_CAM, T_W_S[:3, :3], noise)
+    clock_offsets = {r.name: float(-rng.uniform(0.1, 1.0)) for r in scene.rigs}
+    start_date = dt.datetime(2026, 6, 1, 9, 0, 0, tzinfo=dt.timezone.utc) + dt.timedelta(seconds=int(rng.integers(0, 8 * 3600)))
+    blackouts = []
+    if p.blackout_period_s > 0:
+        t0 = p.blackout_period_s - p.blackout_s
+        while t0 < motion.duration:
+            blackouts.append((t0, t0 + p.blackout_s))
+            t0 += p.blackout_period_s
+
+    for d in ("onboard", "external", "calibration", "groundtruth", "output"):
+        (root / d).mkdir()
+    # -- videos -----------------------------------------------------------------------
+    w, h = p.onboard_size
+    onboard_cam = UMI_GOPRO_2_7K.scaled(w, h)
+    n_onboard = int(np.floor(motion.duration * p.onboard_fps)) + 1
+    onboard = OnboardRenderer(onboard_cam, scene, motion, p.onboard_fps, seed)
+    jobs = [VideoJob("on-board video", onboard, n_onboard, root / "onboard/video.mp4", p.onboard_fps)]
+    n_ext = {}
+    for rig in scene.rigs:
+        r = ExternalRenderer(rig, scene, motion, clock_offsets[rig.name], seed, blackouts)
+        r.fps = p.external_fps
+        n_ext[rig.name] = int(np.floor((motion.duration - clock_offsets[rig.name]) * p.external_fps)) + 1
+        # webcam-like streams: a lighter encoder setting, as such cameras record
+        jobs.append(VideoJob(f"{rig.name} video", r, n_ext[rig.name], root / f"external/{rig.name}.mp4", p.external_fps, 20, "ultrafast"))
+    _render_videos(jobs, progress, workers)
+    # -- sensor data and calibration ---------------------------------------------------
+    formats.write_imu_json(root / "onboard/imu_data.json", imu, p.onboard_fps, start_date)
+    formats.write_openicc_intrinsics(root / "calibration/gopro_intrinsics_2_7k.json", UMI_GOPRO_2_7K, 59.94005994005994)
+    for rig in scene.rigs:
+        formats.write_pinhole_intrinsics(root / f"calibration/{rig.name}_intrinsics.json", rig.camera)
+    # -- ground truth ------------------------------------------------------------------
+    t_frames = np.arange(n_onboard) / p.onboard_fps
+    pc, Rc = motion.camera_pose(t_frames)
+    T_S_C = np.tile(np.eye(4), (len(t_frames), 1, 1))
+    T_S_C[:, :3, :3], T_S_C[:, :3, 3] = Rc, pc
+    T_W_C = T_W_S @ T_S_C
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(T_W_C[:, :3, :3]).as_quat()
+    formats.write_tum(root / "groundtruth/trajectory.tum", t_frames, T_W_C[:, :3, 3], q,
+                      header="on-board camera pose in the world frame (tag under cam0), session clock\nt x y z qx qy qz qw")
+    formats.write_csv(root / "groundtruth/gripper_width.csv", ["t", "width_m"], np.column_stack([t_frames, motion.width(t_frames)]))
+    events = ground_truth_events(motion, scene, p.onboard_fps)
+    formats.write_json(root / "groundtruth/events.json", {"fps": p.onboard_fps, "tasks": events})
+    formats.write_json(
+        root / "groundtruth/rig.json",
+        {"cameras": {r.name: {"T_world_cam": T_W_S @ r.T_S_cam, "clock_offset": clock_offsets[r.name]} for r in scene.rigs}},
+    )
+    formats.write_csv(
+        root / "groundtruth/imu_biases.csv",
+        ["t", "bgx", "bgy", "bgz", "bax", "bay", "baz"],
+        np.column_stack([imu_truth.t_session, imu_truth.gyro_bias, imu_truth.accel_bias]),
+    )
+    formats.write_json(
+        root / "groundtruth/imu.json",
+        {
+            "gravity_world_m_s2": T_W_S[:3, :3] @ np.array([0.0, 0.0, -GRAVITY_M_S2]),
+            "time_offset_s": imu_truth.time_offset_s,
+            "rate_hz": imu_truth.rate_hz,
+            "T_imu_cam": UMI_GOPRO_T_IMU_CAM,
+            "biases": "imu_biases.csv",
+            "T_world_storage": T_W_S @ scene.T_S_storage,
+        },
+    )
+    # -- session.yaml ------------------------------------------------------------------
+    cfg = {
+        "format_version": 1,
+        "name": f"simulated-{p.name}-seed{seed}",
+        "task": "harvest the apple and place it in the box",
+        "onboard": {
+            "video": "onboard/video.mp4",
+            "intrinsics": "calibration/gopro_intrinsics_2_7k.json",
+            "imu": {
+                "source": "json",
+                "path": "onboard/imu_data.json",
+                "rate_hz": 200.0,
+                "T_imu_cam": {"matrix": UMI_GOPRO_T_IMU_CAM.tolist()},
+                "time_offset_s": 0.0,
+                "noise": noise.model_dump(),
+            },
+            "mask_polygons": [[list(xy) for xy in sc.HOUSING_POLYGON]],
+        },
+        "gripper": {
+            "dictionary": sc.ARUCO_DICT,
+            "left_finger": {"id": sc.FINGER_IDS[0], "size_m": sc.FINGER_SIZE},
+            "right_finger": {"id": sc.FINGER_IDS[1], "size_m": sc.FINGER_SIZE},
+            "finger_nominal_depth_m": sc.FINGER_DEPTH,
+            "finger_depth_tolerance_m": 0.008,
+            "body_markers": [{"id": m.id, "size_m": m.size, "group": m.group, "T_cam_marker": _T(m.T_C_marker)} for m in sc.body_markers()],
+            "tcp_offset_m": sc.TCP_OFFSET.tolist(),
+        },
+        "storage_marker": {"id": sc.STORAGE_ID, "size_m": sc.STORAGE_SIZE},
+        "external_cameras": {
+            r.name: {
+                "video": f"external/{r.name}.mp4",
+                "intrinsics": f"calibration/{r.name}_intrinsics.json",
+                "tag": {"id": r.tag_id, "size_m": sc.TAG_SIZE, "T_tag_cam": _T(invert(r.T_cam_tag))},
+            }
+            for r in scene.rigs
+        },
+        "thresholds": {
+            "max_gripper_width_m": sc.MAX_WIDTH,
+            "max_fruit_size_m": MAX_FRUIT_SIZE,
+            "storage_leave_distance_m": LEAVE_DISTANCE,
+        },
+        "groundtruth": {
+            "trajectory": "groundtruth/trajectory.tum",
+            "events": "groundtruth/events.json",
+            "rig": "groundtruth/rig.json",
+            "gripper_width": "groundtruth/gripper_width.csv",
+            "imu": "groundtruth/imu.json",
+        },
+        "output_dir": "output",
+    }
+    validate_config(cfg, root, "session.yaml")  # what we write must load
+    header = f"# agrumi session, written by agrumi {__version__} simulate (preset {p.name}, seed {seed}).\n# Fields: docs/session-format.md\n"
+    formats.write_yaml(root / "session.yaml", cfg, header)
+    return SimulationResult(root, motion.duration, len(events), n_onboard, n_ext)
