@@ -72,8 +72,15 @@ class ExternalRenderer:
         img = np.zeros((H, W, 3), np.uint8)
         mask = np.zeros((H, W), np.uint8)
         n = int(rng.integers(18, 30)) if self.rig.tag_id == 1 else int(rng.integers(6, 12))
-        for _ in range(n):
+        # A user trims what hides the other cameras' tags: keep clusters off them.
+        tags = [q.corners().mean(0) for q in self.scene.tag_quads if q.name.startswith("tag") and q.name != f"tag{self.rig.tag_id}"]
+        keep_off = [self.cam.project((pt @ self.T_C_S[:3, :3].T + self.T_C_S[:3, 3])[None])[0][0] for pt in tags]
+        placed = 0
+        while placed < n:
             c = (int(rng.uniform(0, W)), int(H * rng.uniform(0, 1) ** 2.2))
+            if any(np.hypot(c[0] - k[0], c[1] - k[1]) < 0.12 * W for k in keep_off):
+                continue
+            placed += 1
             for _ in range(int(rng.integers(4, 10))):
                 cc = (c[0] + int(rng.normal(0, 30)), c[1] + int(rng.normal(0, 25)))
                 ax = (int(rng.uniform(18, 45)), int(rng.uniform(7, 16)))

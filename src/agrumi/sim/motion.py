@@ -18,7 +18,7 @@ from .scene import MAX_WIDTH, TCP_OFFSET, Scene
 
 #: how far from the storage marker (camera centre to marker centre) the gripper
 #: counts as having left the storage location in the simulated sessions
-LEAVE_DISTANCE = 0.40
+LEAVE_DISTANCE = 0.60
 #: grasp and release are judged against this width (m): above the largest
 #: simulated apple (72 mm) and below the open jaw (~85 mm)
 MAX_FRUIT_SIZE = 0.075
@@ -124,7 +124,7 @@ def generate_motion(rng: np.random.Generator, scene: Scene, preset: Preset) -> M
         keys.append(Keyframe(t, np.asarray(p, float), R, float(w), phase))
 
     R_home = _orient(rng.normal(0, 0.1), rng.uniform(0.1, 0.3), rng.normal(0, 0.05))
-    p_home = np.array([0.05, 0.30, 1.15]) + rng.normal(0, 0.03, 3)
+    p_home = np.array([-0.30, 0.30, 1.20]) + rng.normal(0, 0.03, 3)
     add(0.0, p_home, R_home, open_w, "start")
     add(dur(0.4, 0.7), p_home, R_home, open_w, "start")
 
@@ -152,7 +152,7 @@ def generate_motion(rng: np.random.Generator, scene: Scene, preset: Preset) -> M
         p_pull = p_grasp - view * rng.uniform(0.12, 0.18) + np.array([0, 0, -0.03])
         add(dur(0.5, 0.8), p_pull, R_tw, 2 * r, "pull")
         # 6. carry it to the crate, pointing down into it, roll undone
-        R_box = _orient(rng.uniform(-0.15, 0.15), rng.uniform(0.95, 1.25), rng.uniform(-0.15, 0.15))
+        R_box = _orient(rng.uniform(-0.12, 0.12), rng.uniform(0.70, 0.87), rng.uniform(-0.12, 0.12))
         p_box = np.array([scene.box_center[0], scene.box_center[1] - 0.02, scene.box_top_z + rng.uniform(0.10, 0.14)])
         p_box[:2] += rng.normal(0, 0.015, 2)
         add(dur(1.3, 1.8), p_box, R_box, 2 * r, "carry")
@@ -161,7 +161,7 @@ def generate_motion(rng: np.random.Generator, scene: Scene, preset: Preset) -> M
         opened = keys[-1].t
         add(dur(0.35, 0.55), p_box, R_box, open_w, "open")
         # 8. leave the storage area: up and back towards the trees
-        p_leave = p_box + np.array([rng.uniform(-0.35, -0.2), rng.uniform(-0.05, 0.05), rng.uniform(0.25, 0.35)])
+        p_leave = p_box + np.array([rng.uniform(-0.45, -0.35), rng.uniform(-0.12, -0.05), rng.uniform(0.30, 0.40)])
         R_leave = _orient(rng.uniform(-0.2, 0.2), rng.uniform(0.3, 0.5), rng.normal(0, 0.05))
         add(dur(0.7, 1.0), p_leave, R_leave, open_w, "leave")
         tasks.append(TaskTruth(k, k, contact, opened, peak, float(np.degrees(angle))))

@@ -219,26 +219,32 @@ def build_scene(rng: np.random.Generator, n_apples: int, external_size: tuple[in
     box_c = np.array([0.75, 0.35]) + rng.normal(0, 0.02, 2)
     stand_z, bw, bd, bh = 0.55, 0.40, 0.30, 0.25
     top_z = stand_z + bh
-    quads.append(Quad(np.array([box_c[0] - 0.40, box_c[1] + 0.25, stand_z]), X, -Y, 0.80, 0.55, flat_texture((120, 95, 70)), True, "stand"))
+    quads.append(Quad(np.array([box_c[0] - 0.40, box_c[1] + 0.35, stand_z]), X, -Y, 0.80, 0.65, flat_texture((120, 95, 70)), True, "stand"))
     ct = crate_texture()
     x0, x1, y0, y1 = box_c[0] - bw / 2, box_c[0] + bw / 2, box_c[1] - bd / 2, box_c[1] + bd / 2
     for o, u, su in [((x0, y0, top_z), X, bw), ((x1, y1, top_z), -X, bw), ((x0, y1, top_z), -Y, bd), ((x1, y0, top_z), Y, bd)]:
         quads.append(Quad(np.array(o, float), u, -Z, su, bh, ct, False, "crate"))
     quads.append(Quad(np.array([x0, y1, stand_z + 0.02]), X, -Y, bw, bd, flat_texture((25, 55, 95)), True, "crate_floor"))
-    tilt = np.radians(rng.uniform(25, 35))
+    tilt = np.radians(rng.uniform(20, 30))
     n = np.array([0.0, -np.cos(tilt), np.sin(tilt)])
     xm = X
     ym = np.cross(n, xm)
-    storage_c = np.array([box_c[0], y1 + 0.03, top_z + 0.10])
+    # On a post just behind the crate: when the picker looks into the crate the
+    # marker sits some 20 deg above the optical axis, clear of the fingers, and
+    # about 45 cm away. Nearer and off-axis, the fisheye bends its edges too
+    # much for ArUco's square test (see docs/simulator.md).
+    storage_c = np.array([box_c[0], y1 + 0.12, top_z + 0.12])
     T_S_storage = transform_from_rt(np.stack([xm, ym, n], axis=1), storage_c)
     board = transform_from_rt(T_S_storage[:3, :3], storage_c - 0.004 * n)
     quads.append(quad_from_pose(board, 0.26, 0.24, flat_texture((200, 190, 170)), "board", one_sided=False))
+    post = np.array([box_c[0] - 0.015, y1 + 0.13, stand_z])
+    quads.append(Quad(post + np.array([0, 0, top_z + 0.09 - stand_z]), X, -Z, 0.03, top_z + 0.09 - stand_z, flat_texture((90, 70, 50)), False, "post"))
     quads.append(aruco_quad(T_S_storage, STORAGE_ID, STORAGE_SIZE))
     # Apples hanging in the foliage, far enough apart to be told apart.
     apples: list[Sphere] = []
     while len(apples) < n_apples:
         r = rng.uniform(0.031, 0.036)
-        c = np.array([rng.uniform(-0.55, 0.25), WALL_Y - 0.6 * r, rng.uniform(1.05, 1.50)])
+        c = np.array([rng.uniform(-0.60, 0.10), WALL_Y - 0.6 * r, rng.uniform(1.05, 1.50)])
         if all(np.linalg.norm(c - a.center) > 0.22 for a in apples):
             red = rng.uniform(0.75, 1.0)
             apples.append(Sphere(c, r, np.array([200 * red, 40 + 50 * (1 - red), 30.0])))
@@ -252,10 +258,11 @@ def build_scene(rng: np.random.Generator, n_apples: int, external_size: tuple[in
         rig = ExternalRig(f"cam{i}", external_camera_model(external_size, rng), T, i, _mount(rng), rng.uniform(1 / 250, 1 / 120))
         rigs.append(rig)
         tag_quads.append(apriltag_quad(rig.T_S_tag, rig.tag_id, TAG_SIZE))
-        # The white backing plate of the tag, a little behind it.
+        # The white backing plate of the tag, a little behind it, facing the same way.
         Tb = rig.T_S_tag.copy()
-        Tb[:3, 3] += Tb[:3, 2] * 0.003
-        tag_quads.append(quad_from_pose(Tb, 0.30, 0.30, flat_texture((235, 235, 230)), f"plate{i}", one_sided=False))
+        Tb[:3, :3] = Tb[:3, :3] @ np.diag([-1.0, 1.0, -1.0])
+        Tb[:3, 3] += rig.T_S_tag[:3, 2] * 0.003
+        tag_quads.append(quad_from_pose(Tb, 0.30, 0.30, flat_texture((235, 235, 230)), f"plate{i}"))
     return Scene(quads, apples, T_S_storage, np.array([box_c[0], box_c[1]]), top_z, rigs, tag_quads)
 
 
