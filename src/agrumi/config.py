@@ -228,12 +228,16 @@ class SessionConfig(Strict):
 
 def _format_error(source: str, err: ValidationError) -> str:
     first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
+    loc_parts = list(first["loc"])
     msg = first["msg"].removeprefix("Value error, ")
     if first["type"] == "extra_forbidden":
         msg = "unknown key"
+    elif first["type"] in ("missing", "too_long") and loc_parts and isinstance(loc_parts[-1], int):
+        loc_parts.pop()  # a fixed-length list (a vector, a quaternion) of the wrong length
+        msg = "has the wrong number of elements"
     elif first["type"] == "missing":
         msg = "required field is missing"
+    loc = ".".join(str(p) for p in loc_parts) or "(top level)"
     more = len(err.errors()) - 1
     return f"{source}: {loc}: {msg}" + (f" (and {more} more problem{'s' * (more > 1)})" if more else "")
 

@@ -5,6 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 
+#: external camera placements the simulator knows (scene.RIG_LAYOUT)
+MAX_EXTERNAL = 4
+
+
 @dataclass(frozen=True)
 class Preset:
     name: str
@@ -41,7 +45,7 @@ def get_preset(name: str, n_tasks: int | None = None, n_external: int | None = N
             raise InputError(f"--tasks must be at least 1, got {n_tasks}")
         p = replace(p, n_tasks=n_tasks)
     if n_external is not None:
-        if n_external < 2:
-            raise InputError(f"--cameras must be at least 2 (each camera must see another's tag), got {n_external}")
+        if not 2 <= n_external <= MAX_EXTERNAL:
+            raise InputError(f"--cameras must be 2 to {MAX_EXTERNAL} (each camera must see another's tag), got {n_external}")
         p = replace(p, n_external=n_external)
     return p

@@ -27,6 +27,7 @@ FINGER_Y = 0.047  # finger markers sit below the optical axis
 FINGER_MARKER_OFFSET = 0.0135  # marker centre to the inner jaw face (x)
 MAX_WIDTH = 0.086  # jaw gap fully open
 TCP_OFFSET = np.array([0.0, 0.045, 0.17])  # between the fingertips, camera frame
+LATERAL_SIZE = 0.045  # lateral-piece markers: with their white margin they fill a 6 cm plate
 
 
 @dataclass
@@ -290,7 +291,7 @@ class BodyMarkerSpec:
 
 def body_markers() -> list[BodyMarkerSpec]:
     """UMI's four 60 mm cube markers (ids 2-5) on a cube above and behind the
-    camera, plus four 50 mm markers on two lateral pieces (ids 20-23)."""
+    camera, plus four 45 mm markers on two lateral pieces (ids 20-23)."""
     X, Y, Z = np.eye(3)
     cube_c, half = np.array([0.0, -0.09, -0.06]), 0.04
 
@@ -304,10 +305,10 @@ def body_markers() -> list[BodyMarkerSpec]:
         face(X, Z, cube_c + X * half, 4, 0.06, "cube"),
         face(-Z, -X, cube_c - Z * half, 5, 0.06, "cube"),
     ]
+    # each lateral piece is an L bracket: a plate facing outwards and one facing down
     for sign, mid_out, mid_down in ((-1, 20, 22), (1, 21, 23)):
-        base = np.array([sign * 0.10, 0.01, -0.07])
-        specs.append(face(sign * X, -sign * Z, base, mid_out, 0.05, "lateral"))
-        specs.append(face(Y, X, base + np.array([-sign * 0.035, 0.03, 0.0]), mid_down, 0.05, "lateral"))
+        specs.append(face(sign * X, -sign * Z, np.array([sign * 0.1225, 0.0, -0.07]), mid_out, LATERAL_SIZE, "lateral"))
+        specs.append(face(Y, X, np.array([sign * 0.09, 0.0375, -0.07]), mid_down, LATERAL_SIZE, "lateral"))
     return specs
 
 

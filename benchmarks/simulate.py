@@ -1,0 +1,98 @@
+"""Rendering throughput of the simulator, for both presets.
+
+For each preset it measures
+- per camera, on one core: frames/s of the renderer alone (median over a
+  sample of frames spread over the session) and of the H.264 encoder;
+- the whole ``simulate()`` on every core: wall time against the session's
+  duration (< 1 means faster than real time).
+
+    python benchmarks/simulate.py [--presets quick paper] [--frames 60] [--repeat 1]
+
+It prints a Markdown table (the one in docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from agrumi.camera import UMI_GOPRO_2_7K
+from agrumi.sim import scene as sc
+from agrumi.sim.external import ExternalRenderer
+from agrumi.sim.motion import generate_motion
+from agrumi.sim.onboard import OnboardRenderer
+from agrumi.sim.presets import get_preset
+from agrumi.sim.session import simulate
+from agrumi.video import VideoWriter
+
+
+def per_camera(preset_name: str, n: int, seed: int = 0) -> list[tuple[str, str, float, float]]:
+    p = get_preset(preset_name)
+    rng = np.random.default_rng(seed)
+    scene = sc.build_scene(rng, p.n_tasks, p.external_size, p.n_external)
+    motion = generate_motion(rng, scene, p)
+    cams = [("on-board", OnboardRenderer(UMI_GOPRO_2_7K.scaled(*p.onboard_size), scene, motion, p.onboard_fps, seed), p.onboard_fps, (18, "superfast"))]
+    for rig in scene.rigs:
+        r = ExternalRenderer(rig, scene, motion, -0.5, seed)
+        r.fps = p.external_fps
+        cams.append((rig.name, r, p.external_fps, (20, "ultrafast")))
+    rows = []
+    for name, r, fps, (crf, enc_preset) in cams:
+        total = int(motion.duration * fps)
+        idx = np.linspace(0, total - 1, n).astype(int)
+        times, frames = [], []
+        for i in idx:
+            t0 = time.perf_counter()
+            frames.append(r.render(int(i)))
+            times.append(time.perf_counter() - t0)
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            with VideoWriter(Path(d) / "v.mp4", r.cam.width, r.cam.height, fps, crf, enc_preset) as w:
+                for f in frames:
+                    w.write(f)
+            enc = (time.perf_counter() - t0) / len(frames)
+        rows.append((name, f"{r.cam.width}x{r.cam.height}", 1.0 / statistics.median(times), 1.0 / enc))
+    return rows
+
+
+def whole_session(preset_name: str, repeat: int, seed: int = 0) -> tuple[float, float]:
+    walls = []
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            res = simulate(Path(d) / "s", preset_name, seed=seed)
+            walls.append(time.perf_counter() - t0)
+    return statistics.median(walls), float(res.duration_s)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--presets", nargs="+", default=["quick", "paper"])
+    ap.add_argument("--frames", type=int, default=60, help="frames sampled per camera")
+    ap.add_argument("--repeat", type=int, default=1, help="whole-session runs per preset (median)")
+    a = ap.parse_args()
+    cv2.setNumThreads(1)  # one core for the per-camera figures
+    print(f"# simulate benchmark: {platform.processor() or platform.machine()}, {len(os.sched_getaffinity(0))} cores, Python {sys.version.split()[0]}, OpenCV {cv2.__version__}\n")
+    print("| preset | camera | resolution | render frames/s (1 core) | encode frames/s (1 core) |")
+    print("|---|---|---|---|---|")
+    for p in a.presets:
+        for name, res, fps_r, fps_e in per_camera(p, a.frames):
+            print(f"| {p} | {name} | {res} | {fps_r:.1f} | {fps_e:.1f} |")
+    print("\n| preset | session duration (s) | simulate wall time (s, all cores) | wall / duration |")
+    print("|---|---|---|---|")
+    for p in a.presets:
+        wall, dur = whole_session(p, a.repeat)
+        print(f"| {p} | {dur:.1f} | {wall:.1f} | {wall / dur:.2f} |")
+
+
+if __name__ == "__main__":
+    main()

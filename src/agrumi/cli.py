@@ -1,0 +1,116 @@
+"""The ``agrumi`` command line. It only parses arguments, calls library
+functions and prints their results; no algorithm lives here."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from . import __version__
+from .errors import AgrumiError
+from .progress import ProgressFn, no_progress
+
+app = typer.Typer(
+    name="agrumi",
+    help="Task samples and 6-DoF trajectories from one continuous hand-held-gripper demonstration.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+out = Console()
+err = Console(stderr=True)
+
+QuietOpt = typer.Option(False, "--quiet", "-q", help="Print nothing but errors.")
+
+
+@contextmanager
+def _progress(quiet: bool) -> Iterator[ProgressFn]:
+    """A rich progress bar per label, unless quiet."""
+    if quiet:
+        yield no_progress
+        return
+    bars = Progress(TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=err, transient=False)
+    tasks: dict[str, int] = {}
+
+    def update(label: str, done: int, total: int) -> None:
+        if label not in tasks:
+            tasks[label] = bars.add_task(label, total=total)
+        bars.update(tasks[label], completed=done, total=total)
+
+    with bars:
+        yield update
+
+
+def _fail(e: AgrumiError) -> None:
+    err.print(f"[bold red]agrumi: error:[/] {e}", highlight=False, soft_wrap=True)
+    raise typer.Exit(1)
+
+
+def _version(value: bool) -> None:
+    if value:
+        out.print(f"agrumi {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(version: Optional[bool] = typer.Option(None, "--version", callback=_version, is_eager=True, help="Show the version.")) -> None:
+    """agrumi: from one continuous on-board video to training-ready task samples."""
+
+
+@app.command()
+def simulate(
+    out_dir: Path = typer.Argument(..., help="Folder to write the session into."),
+    preset: str = typer.Option("quick", help="quick (tests, ~15 s) or paper (the paper's experiment)."),
+    seed: int = typer.Option(0, help="Random seed: the same seed gives the same session."),
+    tasks: Optional[int] = typer.Option(None, help="Number of apples to harvest (default: the preset's)."),
+    cameras: Optional[int] = typer.Option(None, help="Number of external cameras (default 2, at most 4)."),
+    overwrite: bool = typer.Option(False, help="Replace OUT_DIR if it is not empty."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Render a complete simulated session with ground truth."""
+    from .sim.session import simulate as run
+
+    try:
+        with _progress(quiet) as progress:
+            r = run(out_dir, preset, seed=seed, n_tasks=tasks, n_external=cameras, overwrite=overwrite, progress=progress)
+    except AgrumiError as e:
+        _fail(e)
+    if not quiet:
+        ext = ", ".join(f"{k} {v}" for k, v in r.external_frames.items())
+        out.print(f"Wrote {r.path}: {r.duration_s:.1f} s, {r.n_tasks} tasks, on-board {r.onboard_frames} frames, {ext} frames.")
+
+
+@app.command()
+def demo(
+    out_dir: Path = typer.Argument(Path("agrumi-demo"), help="Folder for the demo session."),
+    preset: str = typer.Option("paper", help="Simulator preset."),
+    seed: int = typer.Option(0, help="Random seed."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Simulate a session and run every pipeline stage on it."""
+    from .pipeline import run_demo
+
+    try:
+        with _progress(quiet) as progress:
+            r = run_demo(out_dir, preset=preset, seed=seed, progress=progress)
+    except AgrumiError as e:
+        _fail(e)
+    if quiet:
+        return
+    s = r.simulation
+    out.print(f"[bold]Session[/] {r.session} ({preset} preset, seed {seed}): {s.duration_s:.1f} s, on-board {s.onboard_frames} frames, "
+              + ", ".join(f"{k} {v}" for k, v in s.external_frames.items()) + " frames")
+    table = Table(title="Ground-truth task samples")
+    for col in ("task", "start (s)", "grasp (s)", "release (s)", "end (s)", "frames"):
+        table.add_column(col, justify="right")
+    for t in r.tasks:
+        table.add_row(str(t["index"]), f"{t['start_time']:.2f}", f"{t['grasp_time']:.2f}", f"{t['release_time']:.2f}",
+                      f"{t['end_time']:.2f}", f"{t['start_frame']}-{t['end_frame']}")
+    out.print(table)
+    out.print("Stages run: " + ", ".join(r.stages))

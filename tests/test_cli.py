@@ -1,0 +1,70 @@
+"""The command line: errors are one line with exit code 1; --quiet is quiet;
+the same seed gives the same session, byte for byte."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+
+from typer.testing import CliRunner
+
+from agrumi.cli import app
+from agrumi.formats import read_tum
+from agrumi.sim.session import simulate
+
+runner = CliRunner()
+
+
+def digest(root) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_same_seed_same_session_and_quiet_prints_nothing(tmp_path, quick_session):
+    """`agrumi simulate --quiet` prints nothing and writes exactly what the library
+    writes for the same arguments; another seed gives another session."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    res = runner.invoke(app, ["simulate", str(a), "--preset", "quick", "--seed", "5", "--tasks", "1", "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert res.output == ""
+    simulate(b, "quick", seed=5, n_tasks=1, workers=1)
+    da, db = digest(a), digest(b)
+    assert "onboard/video.mp4" in da and "external/cam1.mp4" in da and "session.yaml" in da
+    assert da == db
+    ta = read_tum(a / "groundtruth/trajectory.tum")[1]
+    tq = read_tum(quick_session / "groundtruth/trajectory.tum")[1]
+    n = min(len(ta), len(tq))
+    assert abs(ta[:n] - tq[:n]).max() > 0.05
+
+
+def test_bad_input_is_one_line_and_exit_1(tmp_path):
+    """Bad arguments: one line on stderr naming what was wrong, no traceback."""
+    for args, words in [
+        (["simulate", str(tmp_path / "x"), "--preset", "bogus"], "unknown preset 'bogus'"),
+        (["simulate", str(tmp_path / "x"), "--cameras", "9"], "--cameras must be 2 to 4"),
+    ]:
+        p = subprocess.run([sys.executable, "-m", "agrumi", *args], capture_output=True, text=True)
+        assert p.returncode == 1
+        assert p.stdout == ""
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and words in lines[0] and "Traceback" not in p.stderr, p.stderr
+
+
+def test_existing_folder_is_not_overwritten(tmp_path):
+    """simulate refuses a non-empty folder unless --overwrite, and leaves it untouched."""
+    (tmp_path / "keep.txt").write_text("mine")
+    res = runner.invoke(app, ["simulate", str(tmp_path), "--quiet"])
+    assert res.exit_code == 1
+    assert "already exists and is not empty" in res.output
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.txt"]
+    res = runner.invoke(app, ["demo", str(tmp_path), "--quiet"])
+    assert res.exit_code == 1 and "does not hold an agrumi demo session" in res.output
+    assert (tmp_path / "keep.txt").read_text() == "mine"
+
+
+def test_demo_reports_the_session_it_made(demo_result):
+    """run_demo (the conftest session) returns the ground-truth tasks and the stages it ran."""
+    assert (demo_result.session / "session.yaml").is_file()
+    assert len(demo_result.tasks) == 2 and demo_result.tasks[0]["start_time"] == 0.0
+    assert demo_result.stages[:2] == ["simulate", "load session"]
+    assert demo_result.simulation.onboard_frames == len(read_tum(demo_result.session / "groundtruth/trajectory.tum")[0])

@@ -1,0 +1,217 @@
+"""The simulator against its own ground truth: physics, detectability, events.
+
+These are the properties later stages rely on, checked on one quick session.
+"""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from agrumi.config import load_session
+from agrumi.formats import read_csv, read_imu_json, read_json, read_tum
+from agrumi.geometry import invert, transform_from_pose
+from agrumi.imu import noise_std_discrete
+from agrumi.markers import aruco_detector, apriltag_detector, apriltag_object_corners, detect_aruco
+from agrumi.video import VideoReader
+
+
+def load_truth(root):
+    s = load_session(root)
+    t, xyz, q = read_tum(root / "groundtruth/trajectory.tum")
+    imu_gt = read_json(root / "groundtruth/imu.json")
+    T = np.stack([transform_from_pose(p, qq) for p, qq in zip(xyz, q)])
+    return s, t, T, imu_gt
+
+
+def imu_at_session_time(root, offset_sign=1.0):
+    imu = read_imu_json(root / "onboard/imu_data.json")
+    gt = read_json(root / "groundtruth/imu.json")
+    b = read_csv(root / "groundtruth/imu_biases.csv", ["t", "bgx", "bax"])
+    t_s = imu.gyro.t_s - offset_sign * gt["time_offset_s"]
+    bg = np.column_stack([b["bgx"], b["bgy"], b["bgz"]])
+    ba = np.column_stack([b["bax"], b["bay"], b["baz"]])
+    return t_s, imu.gyro.values, imu.accel.values, bg, ba
+
+
+def interp(t_new, t, v):
+    return np.column_stack([np.interp(t_new, t, v[:, i]) for i in range(v.shape[1])])
+
+
+def gyro_residual(root, offset_sign=1.0, use_bias=True):
+    s, t, T, gt = load_truth(root)
+    T_imu_cam = np.asarray(gt["T_imu_cam"])
+    R_IC = T_imu_cam[:3, :3]
+    # camera body rate between consecutive frames, at the mid-times
+    dR = np.einsum("nji,njk->nik", T[:-1, :3, :3], T[1:, :3, :3])
+    w_cam = Rotation.from_matrix(dR).as_rotvec() / np.diff(t)[:, None]
+    tm = (t[:-1] + t[1:]) / 2
+    t_s, gyro, _, bg, _ = imu_at_session_time(root, offset_sign)
+    keep = (tm > 0.2) & (tm < t[-1] - 0.2)
+    meas = interp(tm[keep], t_s, gyro - (bg if use_bias else 0))
+    return meas - w_cam[keep] @ R_IC.T, gt
+
+
+def test_gyroscope_matches_the_trajectory_within_the_noise_model(quick_session):
+    """Gyro minus true bias equals the angular velocity differentiated from
+    trajectory.tum (rotated into the IMU frame), to within the white noise."""
+    r, gt = gyro_residual(quick_session)
+    sigma = noise_std_discrete(1.5e-3, gt["rate_hz"])
+    rms = np.sqrt(np.mean(r**2))
+    # interpolation between samples averages the noise down; finite differences
+    # at 60 Hz add a little during the twists
+    assert rms < 1.3 * sigma, (rms, sigma)
+    assert np.abs(r.mean(axis=0)).max() < 0.2 * sigma
+    # ignoring the camera-IMU time offset or the bias is visibly wrong
+    r_no_offset, _ = gyro_residual(quick_session, offset_sign=0.0)
+    assert np.sqrt(np.mean(r_no_offset**2)) > 2 * rms
+    r_no_bias, _ = gyro_residual(quick_session, use_bias=False)
+    assert np.linalg.norm(r_no_bias.mean(axis=0)) > 3 * np.linalg.norm(r.mean(axis=0)) + 1e-3
+
+
+def test_accelerometer_matches_the_trajectory_plus_gravity(quick_session):
+    """Accelerometer minus true bias equals R^T (a - g) of the IMU origin, with
+    a differentiated from trajectory.tum and g the world gravity."""
+    s, t, T, gt = load_truth(quick_session)
+    T_cam_imu = invert(np.asarray(gt["T_imu_cam"]))
+    T_W_I = T @ T_cam_imu
+    p = T_W_I[:, :3, 3]
+    dt = np.diff(t).mean()
+    a = (p[2:] - 2 * p[1:-1] + p[:-2]) / dt**2
+    g = np.asarray(gt["gravity_world_m_s2"])
+    f = np.einsum("nji,nj->ni", T_W_I[1:-1, :3, :3], a - g)
+    tc = t[1:-1]
+    t_s, _, accel, _, ba = imu_at_session_time(quick_session)
+    keep = (tc > 0.2) & (tc < t[-1] - 0.2)
+    r = interp(tc[keep], t_s, accel - ba) - f[keep]
+    sigma = noise_std_discrete(1.7e-2, gt["rate_hz"])
+    assert np.sqrt(np.mean(r**2)) < 1.3 * sigma
+    assert np.abs(r.mean(axis=0)).max() < 0.2 * sigma
+    # gravity magnitude, and a world frame that is not level: assuming z up is wrong
+    assert np.linalg.norm(g) == pytest.approx(9.80665)
+    assert np.degrees(np.arccos(-g[2] / np.linalg.norm(g))) > 10.0
+
+
+def test_imu_rate_is_off_nominal_and_biases_are_not_zero(quick_session):
+    """The 200 Hz IMU runs a little fast or slow and starts with non-zero biases."""
+    imu = read_imu_json(quick_session / "onboard/imu_data.json")
+    gt = read_json(quick_session / "groundtruth/imu.json")
+    assert imu.gyro.rate_hz == pytest.approx(gt["rate_hz"], rel=1e-6)
+    assert 0.0005 < abs(gt["rate_hz"] / 200.0 - 1) < 0.005
+    assert 0.01 < abs(gt["time_offset_s"]) < 0.05
+    _, _, _, bg, ba = imu_at_session_time(quick_session)
+    assert np.linalg.norm(bg[0]) > 1e-4 and np.linalg.norm(ba[0]) > 1e-3
+
+
+def test_events_follow_the_paper_definitions(quick_session):
+    """Tasks tile the session from t = 0; each ends when, after its release, the
+    camera first gets farther from the storage marker than the leave threshold."""
+    s, t, T, gt = load_truth(quick_session)
+    ev = read_json(quick_session / "groundtruth/events.json")
+    tasks = ev["tasks"]
+    assert ev["fps"] == 60.0 and len(tasks) == 2
+    assert tasks[0]["start_time"] == 0.0 and tasks[0]["start_frame"] == 0
+    thr = s.config.thresholds
+    T_W_st = np.asarray(gt["T_world_storage"])
+    dist = np.linalg.norm(T[:, :3, 3] - T_W_st[:3, 3], axis=1)
+    width = read_csv(quick_session / "groundtruth/gripper_width.csv", ["t", "width_m"])["width_m"]
+    for k, task in enumerate(tasks):
+        if k:
+            assert task["start_time"] == tasks[k - 1]["end_time"]
+            assert task["start_frame"] == tasks[k - 1]["end_frame"]
+        assert task["start_time"] < task["grasp_time"] < task["release_time"] < task["end_time"]
+        e = task["end_frame"]
+        assert dist[e] > thr.storage_leave_distance_m >= dist[e - 1]
+        assert e == int(np.ceil(task["end_time"] * 60 - 1e-9))
+        g, r = (int(round(task[x] * 60)) for x in ("grasp_time", "release_time"))
+        assert width[g + 2] < thr.max_fruit_size_m < width[g - 2]
+        assert width[r - 2] < thr.max_fruit_size_m < width[r + 2]
+        assert dist[r] < thr.storage_leave_distance_m  # released over the crate
+        # the twist about the forward axis is fast
+        assert task["twist_peak_rad_s"] >= 5.0 and 60 <= abs(task["twist_angle_deg"]) <= 120
+    # fully open about 8-9 cm; closed on the apple at its diameter
+    assert 0.08 <= width.max() <= 0.09
+    assert width.min() == pytest.approx(min(t["apple_diameter_m"] for t in tasks), abs=1e-6)
+
+
+def test_twists_are_fast_in_the_trajectory(quick_session):
+    """The detach twist peaks at >= 5 rad/s in the ground-truth trajectory itself."""
+    _, t, T, _ = load_truth(quick_session)
+    dR = np.einsum("nji,njk->nik", T[:-1, :3, :3], T[1:, :3, :3])
+    w = np.linalg.norm(Rotation.from_matrix(dR).as_rotvec(), axis=1) / np.diff(t)
+    assert w.max() > 5.0
+
+
+def onboard_detections(root):
+    det = aruco_detector("DICT_4X4_50")
+    out = []
+    with VideoReader(root / "onboard/video.mp4") as r:
+        for f in r.frames():
+            out.append(detect_aruco(det, cv2.cvtColor(f, cv2.COLOR_RGB2GRAY)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def detections(quick_session):
+    return onboard_detections(quick_session)
+
+
+def test_finger_markers_are_detected_in_95_percent_of_frames(quick_session, detections):
+    """OpenCV's ArucoDetector finds both finger markers in >= 95 % of on-board frames."""
+    both = np.mean([(0 in d and 1 in d) for d in detections])
+    assert both >= 0.95, both
+
+
+def test_storage_marker_is_detected_when_near_and_facing(quick_session, detections):
+    """Near the crate (< 60 cm) with the marker in the central view (< 35 deg off
+    axis) and facing the camera (< 60 deg), the storage marker is found."""
+    s, t, T, gt = load_truth(quick_session)
+    T_W_st = np.asarray(gt["T_world_storage"])
+    near = []
+    for i in range(len(t)):
+        T_C_st = invert(T[i]) @ T_W_st
+        p = T_C_st[:3, 3]
+        d = np.linalg.norm(p)
+        off_axis = np.degrees(np.arccos(p[2] / d))
+        facing = np.degrees(np.arccos(-T_C_st[:3, 2] @ p / d))
+        near.append(d < 0.6 and off_axis < 35 and facing < 60)
+    near = np.array(near)
+    found = np.array([12 in d for d in detections])
+    assert near.sum() > 60  # the picker really looks at the crate
+    assert found[near].mean() >= 0.90, found[near].mean()
+
+
+def test_each_camera_sees_the_other_cameras_tag_at_its_true_pose(quick_session):
+    """pupil-apriltags finds the other camera's tag in most frames, at the pose the
+    ground-truth rig and the mounts in session.yaml predict (this pins the tag frame)."""
+    s = load_session(quick_session)
+    rig = read_json(quick_session / "groundtruth/rig.json")["cameras"]
+    det = apriltag_detector()
+    for name, cam_cfg in s.config.external_cameras.items():
+        other = next(n for n in s.config.external_cameras if n != name)
+        oc = s.config.external_cameras[other]
+        cam = s.external_camera(name)
+        T_true = invert(np.asarray(rig[name]["T_world_cam"])) @ np.asarray(rig[other]["T_world_cam"]) @ invert(oc.tag.T_tag_cam.as_matrix())
+        found, errs = 0, []
+        with VideoReader(quick_session / cam_cfg.video) as r:
+            frames = [f for i, f in enumerate(r.frames()) if i % 3 == 0]
+        for f in frames:
+            tags = [d for d in det.detect(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY)) if d.tag_id == oc.tag.id]
+            if not tags:
+                continue
+            found += 1
+            rays = cam.unproject(tags[0].corners)
+            # A small far tag leaves IPPE two close solutions; a wrong axis
+            # convention would put both of them tens of degrees off.
+            n, rvecs, tvecs, _ = cv2.solvePnPGeneric(apriltag_object_corners(oc.tag.size_m), rays[:, :2] / rays[:, 2:], np.eye(3), None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+            errs.append(min(((np.degrees(np.linalg.norm(Rotation.from_matrix(cv2.Rodrigues(rv)[0].T @ T_true[:3, :3]).as_rotvec())), np.linalg.norm(tv.ravel() - T_true[:3, 3]))
+                             for rv, tv in zip(rvecs, tvecs))))
+        assert found / len(frames) >= 0.80, (name, found / len(frames))
+        rot_deg, pos_m = np.median(np.array(errs), axis=0)
+        # a 20 cm tag at 2 m spans ~45 px here: its out-of-plane tilt is only
+        # known to a few degrees, its position to about a centimetre
+        assert pos_m < 0.03 and rot_deg < 8.0, (name, pos_m, rot_deg)
