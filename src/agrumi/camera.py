@@ -16,8 +16,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
+
+
+def camera_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """(3,3) pinhole camera matrix."""
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -45,7 +49,7 @@ class FisheyeCamera:
     @property
     def K(self) -> np.ndarray:
         """(3,3) camera matrix."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+        return camera_matrix(self.fx, self.fy, self.cx, self.cy)
 
     @property
     def D(self) -> np.ndarray:
@@ -134,10 +138,12 @@ class PinholeCamera:
 
     @property
     def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+        """(3,3) camera matrix."""
+        return camera_matrix(self.fx, self.fy, self.cx, self.cy)
 
     @property
     def D(self) -> np.ndarray:
+        """(5,) distortion vector in OpenCV's layout."""
         return np.array(self.dist, dtype=np.float64)
 
     def project(self, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

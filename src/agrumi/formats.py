@@ -58,22 +58,29 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def read_json(path: str | Path) -> Any:
-    path = Path(path)
+def _read_text(path: Path) -> str:
     try:
-        return json.loads(path.read_text())
+        return path.read_text()
     except FileNotFoundError:
         raise FormatError(f"{path}: file not found") from None
+    except (IsADirectoryError, UnicodeDecodeError) as e:
+        raise FormatError(f"{path}: not a text file ({e.__class__.__name__})") from None
+
+
+def read_json(path: str | Path) -> Any:
+    path = Path(path)
+    text = _read_text(path)
+    try:
+        return json.loads(text)
     except json.JSONDecodeError as e:
         raise FormatError(f"{path}: line {e.lineno}: not valid JSON ({e.msg})") from None
 
 
 def read_yaml(path: str | Path) -> Any:
     path = Path(path)
+    text = _read_text(path)
     try:
-        return yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise FormatError(f"{path}: file not found") from None
+        return yaml.safe_load(text)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f"line {mark.line + 1}: " if mark is not None else ""
@@ -245,10 +252,7 @@ def write_tum(path: str | Path, t_s: np.ndarray, xyz: np.ndarray, quat_xyzw: np.
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t (N,), xyz (N,3), quat_xyzw (N,4)) of a TUM file; '#' lines are comments."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise FormatError(f"{path}: file not found") from None
+    text = _read_text(path)
     rows = []
     for i, line in enumerate(text.splitlines(), 1):
         s = line.strip()

@@ -42,7 +42,7 @@ class ExternalRenderer:
         self.K = np.array([[cam.fx, 0, cam.cx + self.pad], [0, cam.fy, cam.cy + self.pad], [0, 0, 1.0]])
         self.W, self.H = cam.width + 2 * self.pad, cam.height + 2 * self.pad
         self.T_C_S = invert(rig.T_S_cam)
-        self.background = np.clip(self._background(), 0, 255).astype(np.uint8)
+        self.background = self._background()
         rng = np.random.default_rng([seed, 200 + rig.tag_id])
         self.foliage, self.foliage_alpha = self._hanging_foliage(rng)
         self.sway = rng.uniform(0, 2 * np.pi, 2)

@@ -18,7 +18,7 @@ from ..camera import FisheyeCamera
 from ..geometry import invert
 from . import scene as sc
 from .motion import Motion
-from .raycast import FAR, Canvas, Rays, cast_quad, cast_sphere, quad_shade, sky
+from .raycast import Canvas, LazyRays, Rays, cast_quad, cast_sphere, quad_shade, sky
 
 
 def brightness(t: np.ndarray, phases: np.ndarray) -> np.ndarray:
@@ -33,6 +33,7 @@ class OnboardRenderer:
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
         b, valid = cam.unproject(np.stack([xx.ravel(), yy.ravel()], 1))
         self.bearings = b.reshape(h, w, 3).astype(np.float32)
+        self.planes = tuple(np.ascontiguousarray(self.bearings[..., i]) for i in range(3))
         rd = np.hypot((xx - cam.cx) / cam.fx, (yy - cam.cy) / cam.fy)
         rd_max = cam._distort(np.array([cam.theta_max]))[0]
         edge = np.clip((rd_max - rd) * cam.fx / 3.0, 0, 1)  # ~3 px soft edge of the image circle
@@ -48,9 +49,9 @@ class OnboardRenderer:
         self.housing = np.zeros((h, w), np.uint8)
         poly = sc.canonical_to_pixels(sc.HOUSING_POLYGON, w, h)
         cv2.fillPoly(self.housing, [np.round(poly * 16).astype(np.int32)], 255, cv2.LINE_AA, shift=4)
-        self.housing_rows = int(max(0, np.floor(poly[:, 1].min()) - 1))
-        a = self.housing[self.housing_rows :].astype(np.float32) / 255.0
-        self.housing_alpha = cv2.merge([a, a, a])
+        self.housing_mask = (self.housing >= 128).astype(np.uint8)
+        self.housing_img = np.zeros((h, w, 3), np.uint8)
+        self.housing_img[:] = (38, 38, 42)  # dark plastic
         rng = np.random.default_rng([seed, 101])
         self.phases = rng.uniform(0, 2 * np.pi, 2)
         self.exposure0 = rng.uniform(1 / 600, 1 / 400)
@@ -102,9 +103,9 @@ class OnboardRenderer:
 
     def _world(self, t: float, p: np.ndarray, R: np.ndarray) -> Canvas:
         h, w = self.cam.height, self.cam.width
-        rays = Rays.rotated(self.bearings, R)
+        rays = LazyRays(self.planes, R)
         cells = Rays.rotated(self.cell_bearings, R)
-        canvas = Canvas(h, w, sky(rays))
+        canvas = Canvas(h, w, sky(cells, (w, h)))
         T_C_S = invert(np.block([[R, p[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]]))
         full = (0, h, 0, w)
         for q, shade, big in self.world_quads:
@@ -117,7 +118,7 @@ class OnboardRenderer:
                 win = (y0 - y0 % 2, y1 + y1 % 2, x0 - x0 % 2, x1 + x1 % 2)
                 win = (win[0], min(win[1], h - h % 2), win[2], min(win[3], w - w % 2))
                 coarse = cells.window(win[0] // 2, win[1] // 2, win[2] // 2, win[3] // 2)
-                cast_quad(canvas, rays.window(*win), win, p, q, shade, coarse)
+                cast_quad(canvas, None, win, p, q, shade, coarse)
             else:
                 cast_quad(canvas, rays.window(*win), win, p, q, shade)
         for sp, state in self.apple_states(t):
@@ -142,7 +143,7 @@ class OnboardRenderer:
         taus = t + exposure * (np.arange(n) / (n - 1) - 0.5)
         ps, Rs = self.motion.camera_pose(taus)
         depth = np.minimum(canvas.depth[::2, ::2], 50.0)[..., None]
-        acc = np.zeros_like(canvas.color)
+        acc = np.zeros(canvas.color.shape, np.float32)
         h, w = self.cam.height, self.cam.width
         for pj, Rj in zip(ps, Rs):
             # point seen at tau: p_j + s R_j d ; in the reference camera: R^T (X - p)
@@ -152,16 +153,13 @@ class OnboardRenderer:
             mx = cv2.resize(uv[..., 0], (w, h), interpolation=cv2.INTER_LINEAR)
             my = cv2.resize(uv[..., 1], (w, h), interpolation=cv2.INTER_LINEAR)
             acc += cv2.remap(canvas.color, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return acc / n
+        return cv2.convertScaleAbs(acc, alpha=1.0 / n)
 
     def _gripper(self, img: np.ndarray, t: float, width: float) -> np.ndarray:
+        """Paint the gripper (fixed to the camera) over the world, in place (uint8)."""
         h, w = self.cam.height, self.cam.width
-        # housing: dark plastic, a little lighter towards its top edge
-        house = np.array([38, 38, 42], np.float32)
-        bottom = img[self.housing_rows :]
-        bottom += self.housing_alpha * (house - bottom)
+        cv2.copyTo(self.housing_img, self.housing_mask, img)
         canvas = Canvas(h, w, img)
-        canvas.depth[:] = FAR
         zero = np.zeros(3)
         left, right = sc.finger_marker_poses(width)
         prims = []
@@ -179,15 +177,14 @@ class OnboardRenderer:
         for q in prims:
             win = self._window(self._outline(q))
             if win is not None:
-                cast_quad(canvas, Rays(self.bearings[..., 0], self.bearings[..., 1], self.bearings[..., 2]).window(*win), win, zero, q, 0.9)
+                cast_quad(canvas, Rays(*self.planes).window(*win), win, zero, q, 0.9)
         for sp, state in self.apple_states(t):
             if state == "gripper":
                 held = sc.Sphere(sc.TCP_OFFSET.copy(), sp.radius, sp.color)
                 pts = held.center + np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * sp.radius
                 win = self._window(pts)
                 if win is not None:
-                    b = self.bearings
-                    cast_sphere(canvas, Rays(b[..., 0], b[..., 1], b[..., 2]).window(*win), win, zero, held)
+                    cast_sphere(canvas, Rays(*self.planes).window(*win), win, zero, held)
         return canvas.color
 
     def exposure(self, t: float) -> float:
@@ -201,7 +198,7 @@ class OnboardRenderer:
         canvas = self._world(t, p, R)
         img = self._blur(canvas, t, self.exposure(t), p, R)
         img = self._gripper(img, t, float(self.motion.width(np.array([t]))[0]))
-        img = cv2.multiply(img, self.vignette3, scale=float(brightness(np.array([t]), self.phases)[0]))
+        img = cv2.multiply(img, self.vignette3, scale=float(brightness(np.array([t]), self.phases)[0]), dtype=cv2.CV_32F)
         return add_sensor_noise(img, np.random.default_rng([self.seed, 7, index]))
 
 

@@ -35,33 +35,56 @@ class Rays:
     def window(self, y0: int, y1: int, x0: int, x1: int) -> "Rays":
         return Rays(self.dx[y0:y1, x0:x1], self.dy[y0:y1, x0:x1], self.dz[y0:y1, x0:x1])
 
+
     def dot(self, v: np.ndarray) -> np.ndarray:
         return self.dx * np.float32(v[0]) + self.dy * np.float32(v[1]) + self.dz * np.float32(v[2])
 
 
+class LazyRays:
+    """Camera-frame bearings (H, W, 3) and a rotation, turned into parent-frame
+    rays only for the windows asked for: most quads cover a small part of the image."""
+
+    def __init__(self, planes: tuple[np.ndarray, np.ndarray, np.ndarray], R: np.ndarray):
+        """``planes``: the bearings' x, y, z components as contiguous (H, W) arrays."""
+        self.planes, self.R = planes, R.astype(np.float32)
+
+    def window(self, y0: int, y1: int, x0: int, x1: int) -> Rays:
+        bx, by, bz = (p[y0:y1, x0:x1] for p in self.planes)
+        R = self.R
+        return Rays(*(bx * R[i, 0] + by * R[i, 1] + bz * R[i, 2] for i in range(3)))
+
+
 class Canvas:
-    """Colour (H, W, 3) and depth (H, W) buffers with z-tested writes."""
+    """Colour (H, W, 3) uint8 and depth (H, W) float32 buffers with z-tested writes."""
 
     def __init__(self, h: int, w: int, background: np.ndarray | None = None):
-        self.color = np.zeros((h, w, 3), np.float32) if background is None else np.asarray(background, np.float32)
+        """``background`` (uint8, used in place) or black."""
+        if background is None:
+            self.color = np.zeros((h, w, 3), np.uint8)
+        else:
+            if background.dtype != np.uint8:
+                raise TypeError("Canvas background must be uint8")
+            self.color = background
         self.depth = np.full((h, w), FAR, np.float32)
 
     def write(self, win: tuple[int, int, int, int], hit: np.ndarray, s: np.ndarray, color: np.ndarray) -> None:
         y0, y1, x0, x1 = win
         d = self.depth[y0:y1, x0:x1]
-        m = hit & (s < d)
-        np.copyto(d, s, where=m)
-        np.copyto(self.color[y0:y1, x0:x1], color, where=m[..., None])
+        m = (hit & (s < d)).view(np.uint8)
+        # cv2.copyTo writes through numpy views in place, ~10x faster than np.copyto(where=)
+        cv2.copyTo(s, m, d)
+        cv2.copyTo(color, m, self.color[y0:y1, x0:x1])
 
 
-def sky(rays: Rays) -> np.ndarray:
-    """A sky gradient (H, W, 3) float for rays that hit nothing (z is up). It is
-    smooth, so it is computed on a 4x coarser grid and upsampled."""
+def sky(rays: Rays, size: tuple[int, int] | None = None) -> np.ndarray:
+    """A sky gradient (uint8, ``size`` = (w, h), default the rays' grid) for rays
+    that hit nothing (z is up). It is smooth, so it is computed on a coarse grid
+    (every other ray) and upsampled."""
     horizon = np.array([215, 225, 235], np.float32)
     zenith = np.array([110, 160, 225], np.float32)
-    h, w = rays.dz.shape
-    t = np.sqrt(np.clip(rays.dz[::4, ::4], 0, 1))[..., None]
-    small = horizon + t * (zenith - horizon)
+    w, h = size or rays.dz.shape[::-1]
+    t = np.sqrt(np.clip(rays.dz[::2, ::2], 0, 1))[..., None]
+    small = (horizon + t * (zenith - horizon)).astype(np.uint8)
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
@@ -83,7 +106,7 @@ def _intersect(rays: Rays, origin: np.ndarray, q: Quad) -> tuple[np.ndarray, np.
 
 def cast_quad(
     canvas: Canvas,
-    rays: Rays,
+    rays: Rays | None,
     win: tuple[int, int, int, int],
     origin: np.ndarray,
     q: Quad,
@@ -94,7 +117,8 @@ def cast_quad(
 
     With ``coarse`` (the same window's rays at the centres of 2x2 pixel cells), the
     plane geometry is solved on that grid and interpolated: it is smooth across a
-    plane, and this quarters the work for the big wall and ground planes.
+    plane, and this quarters the work for the big wall and ground planes
+    (``rays`` is then not needed).
     """
     if coarse is not None:
         sc_, ac, bc = _intersect(coarse, origin, q)
@@ -102,14 +126,31 @@ def cast_quad(
         s, a, b = (cv2.resize(x, size, interpolation=cv2.INTER_LINEAR) for x in (sc_, ac, bc))
     else:
         s, a, b = _intersect(rays, origin, q)
-    hit = (s > 1e-4) & (a >= 0) & (a <= q.su) & (b >= 0) & (b <= q.sv)
-    if not hit.any():
-        return
-    th, tw = q.texture.shape[:2]
+    tex = shaded_rgba(q, shade)
+    th, tw = tex.shape[:2]
     mx = a * np.float32(tw / q.su) - np.float32(0.5)
     my = b * np.float32(th / q.sv) - np.float32(0.5)
-    tex = cv2.remap(q.texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    canvas.write(win, hit, s, cv2.multiply(tex, (shade, shade, shade, 0), dtype=cv2.CV_32F))
+    # The alpha channel (0 outside the texture) tells inside from outside the
+    # quad, so no separate bounds test is needed.
+    rgba = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
+    hit = (rgba[..., 3] >= 128) & (s > 1e-4)
+    canvas.write(win, hit, s, cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB))
+
+
+_SHADED: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def shaded_rgba(q: Quad, shade: float) -> np.ndarray:
+    """The quad's texture times its shading, with an opaque alpha channel. Cached
+    by the texture's identity; the cache holds the texture too, so an id is never
+    reused while its entry lives (textures are made once, see scene.py)."""
+    key = (id(q.texture), round(shade, 6))
+    hit = _SHADED.get(key)
+    if hit is None:
+        rgb = np.clip(q.texture.astype(np.float32) * shade, 0, 255).astype(np.uint8)
+        hit = (q.texture, np.dstack([rgb, np.full(rgb.shape[:2], 255, np.uint8)]))
+        _SHADED[key] = hit
+    return hit[1]
 
 
 def cast_sphere(canvas: Canvas, rays: Rays, win: tuple[int, int, int, int], origin: np.ndarray, sp: Sphere) -> None:
@@ -129,7 +170,7 @@ def cast_sphere(canvas: Canvas, rays: Rays, win: tuple[int, int, int, int], orig
     streak = 1.0 + 0.08 * np.sin(23.0 * nx) * np.sin(19.0 * nz)
     shade = (0.35 + 0.65 * lam) * streak
     color = sp.color.astype(np.float32)[None, None] * shade[..., None] + (lam**24 * 120)[..., None]
-    canvas.write(win, hit, s, color)
+    canvas.write(win, hit, s, np.clip(color, 0, 255).astype(np.uint8))
 
 
 def quad_shade(q: Quad) -> float:

@@ -8,6 +8,7 @@ world frame W is the frame of the AprilTag under cam0, which is not level;
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -81,12 +82,23 @@ def _with_margin(img: np.ndarray, cells: int, cell_px: int, value: int = 255) ->
     return cv2.copyMakeBorder(img, m, m, m, m, cv2.BORDER_CONSTANT, value=value)
 
 
+# Textures are made once and shared (the renderers cache shaded copies by identity).
+@functools.lru_cache(maxsize=None)
+def aruco_texture(marker_id: int, margin_cells: int, cell_px: int) -> np.ndarray:
+    img = markers.aruco_marker_image(ARUCO_DICT, marker_id, cell_px)
+    return cv2.cvtColor(_with_margin(img, margin_cells, cell_px), cv2.COLOR_GRAY2RGB)
+
+
+@functools.lru_cache(maxsize=None)
+def apriltag_texture(tag_id: int, margin_cells: int, cell_px: int) -> np.ndarray:
+    return cv2.cvtColor(_with_margin(markers.apriltag_image(tag_id, cell_px), margin_cells, cell_px), cv2.COLOR_GRAY2RGB)
+
+
 def aruco_quad(T_parent_marker: np.ndarray, marker_id: int, size: float, margin_cells: int = 1, cell_px: int = 12) -> Quad:
     """A printed ArUco marker (with a white margin) in OpenCV's marker frame:
     x right, y up, front face +z. Texture (0,0) is the TL corner of the sheet."""
-    img = markers.aruco_marker_image(ARUCO_DICT, marker_id, cell_px)
-    cells = img.shape[0] // cell_px
-    tex = cv2.cvtColor(_with_margin(img, margin_cells, cell_px), cv2.COLOR_GRAY2RGB)
+    tex = aruco_texture(marker_id, margin_cells, cell_px)
+    cells = tex.shape[0] // cell_px - 2 * margin_cells
     full = size * (cells + 2 * margin_cells) / cells
     q = quad_from_pose(T_parent_marker, full, full, tex, f"aruco{marker_id}")
     return q
@@ -95,8 +107,7 @@ def aruco_quad(T_parent_marker: np.ndarray, marker_id: int, size: float, margin_
 def apriltag_quad(T_parent_tag: np.ndarray, tag_id: int, size: float, margin_cells: int = 1, cell_px: int = 12) -> Quad:
     """A printed tag36h11 tag in pupil-apriltags' tag frame: z into the tag, so the
     print faces -z; upright it has x to the viewer's left and y up."""
-    img = markers.apriltag_image(tag_id, cell_px)
-    tex = cv2.cvtColor(_with_margin(img, margin_cells, cell_px), cv2.COLOR_GRAY2RGB)
+    tex = apriltag_texture(tag_id, margin_cells, cell_px)
     full = size * (8 + 2 * margin_cells) / 8
     R, t = T_parent_tag[:3, :3], T_parent_tag[:3, 3]
     u, v = -R[:, 0], -R[:, 1]  # texture right = tag -x, texture down = tag -y
@@ -139,6 +150,7 @@ def crate_texture(w: int = 256, h: int = 160) -> np.ndarray:
     return img
 
 
+@functools.lru_cache(maxsize=None)
 def flat_texture(rgb: tuple[int, int, int], size: int = 8) -> np.ndarray:
     img = np.zeros((size, size, 3), np.uint8)
     img[:] = rgb
