@@ -19,6 +19,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def canonical_to_pixels(points, width: int, height: int) -> np.ndarray:
+    """UMI's canonical image coordinates (pixels / image height, origin at the
+    image centre) to pixels, (N,2) -> (N,2): they hold at every resolution."""
+    return np.asarray(points, float) * height + np.array([width / 2, height / 2])
+
+
 def camera_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """(3,3) pinhole camera matrix."""
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])

@@ -70,6 +70,8 @@ def simulate(
     seed: int = typer.Option(0, help="Random seed: the same seed gives the same session."),
     tasks: Optional[int] = typer.Option(None, help="Number of apples to harvest (default: the preset's)."),
     cameras: Optional[int] = typer.Option(None, help="Number of external cameras (default 2, at most 4)."),
+    finger_dropout: Optional[float] = typer.Option(None, help="Fraction of frames with unreadable finger markers."),
+    storage_occluded: bool = typer.Option(False, "--storage-occluded", help="A leaf sways in front of the storage marker."),
     overwrite: bool = typer.Option(False, help="Replace OUT_DIR if it is not empty."),
     quiet: bool = QuietOpt,
 ) -> None:
@@ -78,12 +80,51 @@ def simulate(
 
     try:
         with _progress(quiet) as progress:
-            r = run(out_dir, preset, seed=seed, n_tasks=tasks, n_external=cameras, overwrite=overwrite, progress=progress)
+            r = run(out_dir, preset, seed=seed, n_tasks=tasks, n_external=cameras, finger_dropout=finger_dropout,
+                    storage_occluded=storage_occluded or None, overwrite=overwrite, progress=progress)
     except AgrumiError as e:
         _fail(e)
     if not quiet:
         ext = ", ".join(f"{k} {v}" for k, v in r.external_frames.items())
         out.print(f"Wrote {r.path}: {r.duration_s:.1f} s, {r.n_tasks} tasks, on-board {r.onboard_frames} frames, {ext} frames.")
+
+
+@app.command()
+def segment(
+    session: Path = typer.Argument(..., help="Session folder (or its session.yaml)."),
+    suggest: bool = typer.Option(False, "--suggest", help="Also propose thresholds from the signals, and say why."),
+    clips: bool = typer.Option(False, "--clips", help="Also write one MP4 per task to output/clips/."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Split the continuous on-board video into task samples."""
+    from .segment import run_segment
+
+    try:
+        with _progress(quiet) as progress:
+            r = run_segment(session, clips=clips, suggest=suggest, progress=progress)
+    except AgrumiError as e:
+        _fail(e)
+    if quiet:
+        return
+    _print_tasks(r)
+    if r.suggestions:
+        values, why = r.suggestions
+        out.print("[bold]Suggested thresholds[/] (session.yaml 'thresholds'):")
+        for line in why:
+            out.print(f"  - {line}")
+    out.print("Wrote " + ", ".join(str(p) for p in r.outputs[:4]) + (f" and {len(r.outputs) - 4} clips" if len(r.outputs) > 4 else ""))
+
+
+def _print_tasks(r) -> None:
+    table = Table(title=f"Task samples (width calibrated from the {r.calibration.source})")
+    for col in ("task", "start (s)", "grasp (s)", "release (s)", "end (s)", "frames", "complete"):
+        table.add_column(col, justify="right")
+    fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    for t in r.tasks:
+        table.add_row(str(t.index), fmt(t.start_time), fmt(t.grasp_time), fmt(t.release_time), fmt(t.end_time),
+                      f"{t.start_frame}-{t.end_frame}", "yes" if t.complete else "[yellow]no[/]")
+    out.print(table)
+    out.print("Detection rates: " + ", ".join(f"{k} {v:.0%}" for k, v in r.detection_rates.items()))
 
 
 @app.command()
@@ -113,4 +154,8 @@ def demo(
         table.add_row(str(t["index"]), f"{t['start_time']:.2f}", f"{t['grasp_time']:.2f}", f"{t['release_time']:.2f}",
                       f"{t['end_time']:.2f}", f"{t['start_frame']}-{t['end_frame']}")
     out.print(table)
+    if r.segments is not None:
+        _print_tasks(r.segments)
+        if r.segment_errors:
+            out.print("Against the ground truth: " + r.segment_errors)
     out.print("Stages run: " + ", ".join(r.stages))

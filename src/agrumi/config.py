@@ -128,6 +128,9 @@ class Onboard(Strict):
     video: InputFile
     intrinsics: InputFile = Field(description="OpenImuCameraCalibrator FISHEYE JSON, at any resolution")
     imu: Imu
+    #: A short clip of the gripper opening fully and closing fully (UMI's gripper
+    #: calibration video); without it the width is calibrated from the demo itself.
+    gripper_calibration: InputFile | None = None
     #: Polygons to ignore when detecting markers, in UMI's canonical coordinates
     #: (pixels divided by the image height, origin at the image centre).
     mask_polygons: list[list[tuple[float, float]]] = []
@@ -180,6 +183,15 @@ class Thresholds(Strict):
         return self
 
 
+class Segmentation(Strict):
+    """How ``agrumi segment`` turns the signals into task samples."""
+
+    distance_from: Literal["camera", "tcp"] = Field("camera", description="storage distance from the camera centre or the TCP")
+    release_fraction: float = Field(0.5, gt=0, lt=1, description="release: width above max_fruit + f (max_gripper - max_fruit)")
+    min_state_s: float = Field(0.15, gt=0, description="a grasp, release or leave must hold this long")
+    max_gap_s: float = Field(0.5, gt=0, description="missed detections bridged up to this long")
+
+
 class GroundTruth(Strict):
     trajectory: InputFile | None = None
     events: InputFile | None = None
@@ -197,6 +209,7 @@ class SessionConfig(Strict):
     storage_marker: Marker
     external_cameras: dict[str, ExternalCamera]
     thresholds: Thresholds
+    segmentation: Segmentation = Segmentation()
     groundtruth: GroundTruth | None = None
     output_dir: str = "output"
 

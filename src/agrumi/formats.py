@@ -292,3 +292,37 @@ def read_csv(path: str | Path, required: list[str]) -> dict[str, np.ndarray]:
     except ValueError as e:
         raise FormatError(f"{path}: not a numeric CSV ({e})") from None
     return {name: a[:, i] for i, name in enumerate(header)}
+
+
+# -- UMI's tag_detection.pkl -----------------------------------------------------------
+def write_tag_detection_pkl(path: str | Path, frames: list[dict]) -> None:
+    """UMI's ``tag_detection.pkl``: a list with one dict per frame,
+    ``{"frame_idx", "time", "tag_dict": {id: {"rvec", "tvec", "corners"}}}``."""
+    import pickle
+
+    clean = [
+        {
+            "frame_idx": int(f["frame_idx"]),
+            "time": float(f["time"]),
+            "tag_dict": {int(k): {n: np.asarray(v[n]) for n in ("rvec", "tvec", "corners")} for k, v in f["tag_dict"].items()},
+        }
+        for f in frames
+    ]
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        pickle.dump(clean, fh)
+
+
+def read_tag_detection_pkl(path: str | Path) -> list[dict]:
+    import pickle
+
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            data = pickle.load(fh)
+    except FileNotFoundError:
+        raise FormatError(f"{path}: file not found") from None
+    except (pickle.UnpicklingError, EOFError) as e:
+        raise FormatError(f"{path}: not a pickle ({e})") from None
+    if not isinstance(data, list) or (data and not {"frame_idx", "time", "tag_dict"} <= set(data[0])):
+        raise FormatError(f"{path}: expected UMI's tag detection list of {{frame_idx, time, tag_dict}}")
+    return data

@@ -22,12 +22,29 @@ def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
 
 
-def aruco_detector(name: str, subpixel: bool = True) -> cv2.aruco.ArucoDetector:
-    """An ArucoDetector for a predefined dictionary, with sub-pixel corner refinement."""
+def aruco_dictionary_file(path) -> cv2.aruco.Dictionary:
+    """A custom dictionary written by OpenCV (``nmarkers``, ``markersize``, ``marker_i``)."""
+    from .errors import FormatError
+
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    if not fs.isOpened():
+        raise FormatError(f"{path}: cannot open as an OpenCV dictionary file")
+    d = cv2.aruco.Dictionary()
+    ok = d.readDictionary(fs.root())
+    fs.release()
+    if not ok:
+        raise FormatError(f"{path}: fields 'nmarkers', 'markersize' and 'marker_<i>' expected")
+    return d
+
+
+def aruco_detector(dictionary: "str | cv2.aruco.Dictionary", subpixel: bool = True) -> cv2.aruco.ArucoDetector:
+    """An ArucoDetector for a predefined dictionary (by name) or a Dictionary, with
+    sub-pixel corner refinement: it is what the marker poses need."""
     params = cv2.aruco.DetectorParameters()
     if subpixel:
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-    return cv2.aruco.ArucoDetector(aruco_dictionary(name), params)
+    d = aruco_dictionary(dictionary) if isinstance(dictionary, str) else dictionary
+    return cv2.aruco.ArucoDetector(d, params)
 
 
 def detect_aruco(detector: cv2.aruco.ArucoDetector, gray: np.ndarray) -> dict[int, np.ndarray]:
@@ -69,3 +86,139 @@ def apriltag_object_corners(size_m: float) -> np.ndarray:
     """(4,3) corners 0..3 of a pupil-apriltags detection in the tag frame."""
     h = size_m / 2
     return np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], dtype=float)
+
+
+# -- poses on any camera, from bearing vectors ----------------------------------------
+def _virtual_view(bearings: np.ndarray) -> np.ndarray:
+    """R_virtual_cam of a virtual pinhole looking along the mean of the bearings, so
+    that every bearing of a marker has z > 0 there even past 90 deg off axis."""
+    z = bearings.mean(axis=0)
+    z /= np.linalg.norm(z)
+    helper = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z])  # rows: virtual axes in camera coordinates
+
+
+def planar_pose_candidates(bearings: np.ndarray, object_corners: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """Both IPPE solutions for a square marker seen along four unit bearings.
+
+    bearings (4,3) in the camera frame (any direction, past 90 deg included);
+    object_corners (4,3) in the marker frame, z = 0. Returns [(R_cam_marker (3,3),
+    t_cam_marker (3,), angular RMS error in rad)], best first. Working on bearings
+    rather than on the z = 1 plane is what keeps this right over the whole fisheye image.
+    """
+    Rv = _virtual_view(bearings)
+    bv = bearings @ Rv.T
+    xy = (bv[:, :2] / bv[:, 2:3]).reshape(-1, 1, 2)
+    _, rvecs, tvecs, _ = cv2.solvePnPGeneric(object_corners, xy, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    out = []
+    for rv, tv in zip(rvecs, tvecs):
+        R = Rv.T @ cv2.Rodrigues(rv)[0]
+        t = Rv.T @ tv.ravel()
+        pred = object_corners @ R.T + t
+        pred /= np.linalg.norm(pred, axis=1, keepdims=True)
+        err = float(np.sqrt(np.mean(np.arccos(np.clip(np.sum(pred * bearings, axis=1), -1, 1)) ** 2)))
+        out.append((R, t, err))
+    return sorted(out, key=lambda x: x[2])
+
+
+def marker_pose(corners_px: np.ndarray, size_m: float, camera, ambiguity_ratio: float = 2.0) -> dict | None:
+    """Pose of a detected ArUco marker on ``camera`` (any model with ``unproject``).
+
+    Returns UMI's tag_dict entry ``{"rvec", "tvec", "corners"}`` plus ``"err_rad"``
+    (angular RMS of the chosen solution) and ``"ambiguous"`` (the other IPPE
+    solution is a pose more than 5 deg away that fits nearly as well: its error
+    is within ``ambiguity_ratio`` of the best's), or None if a corner lies
+    outside the camera model.
+    """
+    rays = camera.unproject(np.asarray(corners_px, float))
+    if isinstance(rays, tuple):  # the fisheye also says which pixels have a ray
+        rays, ok = rays
+        if not ok.all():
+            return None
+    cands = planar_pose_candidates(rays, aruco_object_corners(size_m))
+    R, t, err = cands[0]
+    ambiguous = False
+    if len(cands) > 1:
+        R2, _, err2 = cands[1]
+        # ambiguous: the two solutions are different poses that fit about equally
+        apart_deg = np.degrees(np.arccos(np.clip((np.trace(R.T @ R2) - 1) / 2, -1, 1)))
+        ambiguous = bool(apart_deg > 5.0 and err2 < ambiguity_ratio * max(err, 1e-9))
+    return {
+        "rvec": cv2.Rodrigues(R)[0].ravel(),
+        "tvec": t,
+        "corners": np.asarray(corners_px, float),
+        "err_rad": err,
+        "ambiguous": bool(ambiguous),
+    }
+
+
+class TrackingDetector:
+    """ArUco detection that is cheap when it can be and thorough when it must.
+
+    - Markers seen in the previous call are searched at full resolution in a
+      window around where they were (grown by ``margin`` of their size).
+    - Everything else is searched coarse-to-fine: on the image at ``1/coarse``
+      resolution, then each candidate again at full resolution in a window, so
+      the corners are the full-resolution sub-pixel ones.
+    - Every ``full_every`` calls (and on demand) the whole image is searched at
+      full resolution, so nothing small stays lost.
+
+    One instance per sequence of frames: it keeps state between calls.
+    """
+
+    def __init__(self, dictionary, ids: set[int], coarse_width: int = 480, margin: float = 0.8, full_every: int = 30,
+                 memory: int = 90, coarse_every: int = 2):
+        self.fine = aruco_detector(dictionary)
+        self.coarse_det = aruco_detector(dictionary, subpixel=False)
+        self.ids, self.coarse_width, self.margin = set(ids), coarse_width, margin
+        self.full_every, self.memory, self.coarse_every = full_every, memory, coarse_every
+        self.last: dict[int, tuple[np.ndarray, int]] = {}  # id -> (corners, call it was last seen in)
+        self.calls = 0
+
+    def _window(self, corners: np.ndarray, shape: tuple[int, int], grow: float) -> tuple[int, int, int, int]:
+        lo, hi = corners.min(0), corners.max(0)
+        pad = grow * max(hi - lo) + 8
+        x0, y0 = np.maximum(np.floor(lo - pad).astype(int), 0)
+        x1, y1 = np.minimum(np.ceil(hi + pad).astype(int), [shape[1], shape[0]])
+        return y0, y1, x0, x1
+
+    def _in_window(self, gray: np.ndarray, win: tuple[int, int, int, int]) -> dict[int, np.ndarray]:
+        y0, y1, x0, x1 = win
+        found = detect_aruco(self.fine, np.ascontiguousarray(gray[y0:y1, x0:x1]))
+        return {k: v + [x0, y0] for k, v in found.items()}
+
+    def __call__(self, gray: np.ndarray) -> dict[int, np.ndarray]:
+        """{id: (4,2) corners} of the wanted markers in a grey frame."""
+        self.calls += 1
+        if self.calls % self.full_every == 1 or self.full_every == 1:
+            out = {k: v for k, v in detect_aruco(self.fine, gray).items() if k in self.ids}
+        else:
+            out = self._tracked(gray)
+        for k, v in out.items():
+            self.last[k] = (v, self.calls)
+        # a marker unseen for a while may be anywhere: stop looking where it was
+        self.last = {k: v for k, v in self.last.items() if self.calls - v[1] <= self.memory}
+        return out
+
+    def _tracked(self, gray: np.ndarray) -> dict[int, np.ndarray]:
+        out: dict[int, np.ndarray] = {}
+        for mid, (c, _) in self.last.items():
+            if mid in out:
+                continue
+            found = self._in_window(gray, self._window(c, gray.shape, self.margin))
+            out.update({k: v for k, v in found.items() if k in self.ids})
+        missing = self.ids - set(out)
+        # Lost markers are looked for on a ~coarse_width-wide image every few calls:
+        # the storage marker matters when near, and is large in the image then.
+        if missing and self.calls % self.coarse_every == 0:
+            f = max(1.0, gray.shape[1] / self.coarse_width)
+            small = cv2.resize(gray, None, fx=1 / f, fy=1 / f, interpolation=cv2.INTER_AREA) if f > 1 else gray
+            for mid, c in detect_aruco(self.coarse_det, small).items():
+                if mid in missing:
+                    found = self._in_window(gray, self._window(c * f, gray.shape, 0.5))
+                    if mid in found:
+                        out[mid] = found[mid]
+        return out

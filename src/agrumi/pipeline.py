@@ -21,6 +21,8 @@ class DemoResult:
     simulation: SimulationResult
     tasks: list[dict]
     stages: list[str] = field(default_factory=list)
+    segments: object | None = None  # segment.SegmentResult
+    segment_errors: str = ""
 
 
 def _is_agrumi_session(path: Path) -> bool:
@@ -46,4 +48,16 @@ def run_demo(
     stages = ["simulate", "load session"]
     gt = session.config.groundtruth
     tasks = read_json(session.path(gt.events))["tasks"] if gt and gt.events else []
-    return DemoResult(out, sim, tasks, stages)
+    result = DemoResult(out, sim, tasks, stages)
+    from .segment import run_segment
+
+    result.segments = run_segment(out, progress=progress)
+    stages.append("segment")
+    found = result.segments.tasks
+    if len(found) == len(tasks):
+        d_start = max(abs(f.start_frame - t["start_frame"]) for f, t in zip(found, tasks))
+        d_end = max(abs(f.end_frame - t["end_frame"]) for f, t in zip(found, tasks))
+        result.segment_errors = f"{len(found)} of {len(tasks)} tasks found, boundaries within {max(d_start, d_end)} frames"
+    else:
+        result.segment_errors = f"{len(found)} tasks found, {len(tasks)} in the ground truth"
+    return result

@@ -175,3 +175,16 @@ def generate_motion(rng: np.random.Generator, scene: Scene, preset: Preset) -> M
     }
     m = Motion(keys, tasks, keys[-1].t, tremor)
     return m
+
+
+def calibration_motion(rng: np.random.Generator, motion: Motion) -> Motion:
+    """UMI's gripper calibration clip: the gripper held still at the session's
+    first pose while it opens fully, closes fully and opens again (about 3 s)."""
+    k0 = motion.keys[0]
+    open_w = k0.width
+    keys = []
+    t = 0.0
+    for dt, w in ((0.0, open_w), (0.5, open_w), (0.7, 0.0), (0.5, 0.0), (0.7, open_w), (0.5, open_w)):
+        t += dt * rng.uniform(0.9, 1.1) if dt else 0.0
+        keys.append(Keyframe(t, k0.p.copy(), k0.R.copy(), w, "calibration"))
+    return Motion(keys, [], keys[-1].t, motion.tremor)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..camera import FisheyeCamera
+from ..camera import FisheyeCamera, canonical_to_pixels
 from ..geometry import invert
 from . import scene as sc
 from .motion import Motion
@@ -27,8 +27,11 @@ def brightness(t: np.ndarray, phases: np.ndarray) -> np.ndarray:
 
 
 class OnboardRenderer:
-    def __init__(self, cam: FisheyeCamera, scene: sc.Scene, motion: Motion, fps: float, seed: int):
+    def __init__(self, cam: FisheyeCamera, scene: sc.Scene, motion: Motion, fps: float, seed: int,
+                 finger_dropout: float = 0.0, storage_leaf: bool = False):
         self.cam, self.scene, self.motion, self.fps, self.seed = cam, scene, motion, fps, seed
+        self.finger_dropout = finger_dropout
+        self.storage_leaf = storage_leaf
         h, w = cam.height, cam.width
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
         b, valid = cam.unproject(np.stack([xx.ravel(), yy.ravel()], 1))
@@ -47,7 +50,7 @@ class OnboardRenderer:
         self.half = self.bearings[::2, ::2].copy()
         # The gripper housing: static at the bottom of the image.
         self.housing = np.zeros((h, w), np.uint8)
-        poly = sc.canonical_to_pixels(sc.HOUSING_POLYGON, w, h)
+        poly = canonical_to_pixels(sc.HOUSING_POLYGON, w, h)
         cv2.fillPoly(self.housing, [np.round(poly * 16).astype(np.int32)], 255, cv2.LINE_AA, shift=4)
         self.housing_mask = (self.housing >= 128).astype(np.uint8)
         self.housing_img = np.zeros((h, w, 3), np.uint8)
@@ -108,7 +111,8 @@ class OnboardRenderer:
         canvas = Canvas(h, w, sky(cells, (w, h)))
         T_C_S = invert(np.block([[R, p[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]]))
         full = (0, h, 0, w)
-        for q, shade, big in self.world_quads:
+        quads = self.world_quads + ([(self._leaf(t), 0.8, False)] if self.storage_leaf else [])
+        for q, shade, big in quads:
             win = full if big else self._window((self._outline(q) @ T_C_S[:3, :3].T) + T_C_S[:3, 3])
             if win is None:
                 continue
@@ -155,7 +159,24 @@ class OnboardRenderer:
             acc += cv2.remap(canvas.color, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return cv2.convertScaleAbs(acc, alpha=1.0 / n)
 
-    def _gripper(self, img: np.ndarray, t: float, width: float) -> np.ndarray:
+    def _hidden_fingers(self, index: int) -> set[int]:
+        """Finger markers made unreadable in this frame (mud, glare)."""
+        if self.finger_dropout <= 0:
+            return set()
+        rng = np.random.default_rng([self.seed, 31, index])
+        if rng.random() >= self.finger_dropout:
+            return set()
+        return [{sc.FINGER_IDS[0]}, {sc.FINGER_IDS[1]}, set(sc.FINGER_IDS)][int(rng.integers(0, 3))]
+
+    def _leaf(self, t: float) -> sc.Quad:
+        """A leaf swaying 4 cm in front of the storage marker: beside it most of the
+        time, over one side of it about a third of the time (gaps of ~0.35 s)."""
+        T = self.scene.T_S_storage.copy()
+        phase = np.sin(2 * np.pi * t / 1.1 + 0.4)
+        T[:3, 3] += T[:3, 2] * 0.04 + T[:3, 0] * (0.16 + 0.07 * phase) + T[:3, 1] * 0.03
+        return sc.quad_from_pose(T, 0.08, 0.05, sc.flat_texture((45, 95, 35)), "leaf", one_sided=False)
+
+    def _gripper(self, img: np.ndarray, t: float, width: float, hidden: set[int] = frozenset()) -> np.ndarray:
         """Paint the gripper (fixed to the camera) over the world, in place (uint8)."""
         h, w = self.cam.height, self.cam.width
         cv2.copyTo(self.housing_img, self.housing_mask, img)
@@ -167,7 +188,10 @@ class OnboardRenderer:
             plate = T.copy()
             plate[:3, 3] -= T[:3, 2] * 0.0008
             prims.append(sc.quad_from_pose(plate, 0.028, 0.05, sc.flat_texture((150, 150, 155)), "finger"))
-            prims.append(sc.aruco_quad(T, mid, sc.FINGER_SIZE))
+            if mid not in hidden:
+                prims.append(sc.aruco_quad(T, mid, sc.FINGER_SIZE))
+            else:  # a smear of mud over the marker
+                prims.append(sc.quad_from_pose(T, sc.FINGER_SIZE * 1.3, sc.FINGER_SIZE * 1.3, sc.flat_texture((90, 70, 50)), "mud"))
             # the finger reaching forward to the tip, seen nearly edge-on
             sign = np.sign(T[0, 3])
             tip = np.eye(4)
@@ -197,7 +221,7 @@ class OnboardRenderer:
         p, R = p[0], R[0]
         canvas = self._world(t, p, R)
         img = self._blur(canvas, t, self.exposure(t), p, R)
-        img = self._gripper(img, t, float(self.motion.width(np.array([t]))[0]))
+        img = self._gripper(img, t, float(self.motion.width(np.array([t]))[0]), self._hidden_fingers(index))
         img = cv2.multiply(img, self.vignette3, scale=float(brightness(np.array([t]), self.phases)[0]), dtype=cv2.CV_32F)
         return add_sensor_noise(img, np.random.default_rng([self.seed, 7, index]))
 

@@ -23,6 +23,11 @@ class Preset:
     blackout_period_s: float = 0.0
     #: a factor on how long each motion phase lasts (1 = the paper's pace)
     pace: float = 1.0
+    #: fraction of on-board frames in which finger markers are unreadable (mud,
+    #: glare): one or both of them
+    finger_dropout: float = 0.0
+    #: a leaf sways in front of the storage marker and hides part of it at times
+    storage_occluded: bool = False
 
 
 PRESETS: dict[str, Preset] = {
@@ -34,7 +39,13 @@ PRESETS: dict[str, Preset] = {
 }
 
 
-def get_preset(name: str, n_tasks: int | None = None, n_external: int | None = None) -> Preset:
+def get_preset(
+    name: str,
+    n_tasks: int | None = None,
+    n_external: int | None = None,
+    finger_dropout: float | None = None,
+    storage_occluded: bool | None = None,
+) -> Preset:
     from ..errors import InputError
 
     if name not in PRESETS:
@@ -48,4 +59,10 @@ def get_preset(name: str, n_tasks: int | None = None, n_external: int | None = N
         if not 2 <= n_external <= MAX_EXTERNAL:
             raise InputError(f"--cameras must be 2 to {MAX_EXTERNAL} (each camera must see another's tag), got {n_external}")
         p = replace(p, n_external=n_external)
+    if finger_dropout is not None:
+        if not 0 <= finger_dropout < 1:
+            raise InputError(f"--finger-dropout must be in [0, 1), got {finger_dropout}")
+        p = replace(p, finger_dropout=finger_dropout)
+    if storage_occluded is not None:
+        p = replace(p, storage_occluded=storage_occluded)
     return p

@@ -330,10 +330,6 @@ def body_markers() -> list[BodyMarkerSpec]:
 HOUSING_POLYGON = [(-0.70, 0.17), (-0.42, 0.25), (-0.16, 0.355), (0.16, 0.355), (0.42, 0.25), (0.70, 0.17), (0.70, 0.52), (-0.70, 0.52)]
 
 
-def canonical_to_pixels(poly: list[tuple[float, float]], width: int, height: int) -> np.ndarray:
-    return np.asarray(poly, float) * height + np.array([width / 2, height / 2])
-
-
 def rig_visibility(scene: Scene) -> dict[tuple[str, str], bool]:
     """Whether each camera's image holds each other camera's tag centre (a layout check)."""
     out = {}

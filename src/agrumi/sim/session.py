@@ -28,7 +28,7 @@ from ..video import VideoWriter
 from . import scene as sc
 from .external import ExternalRenderer
 from .imu_synth import synthesize_imu
-from .motion import LEAVE_DISTANCE, MAX_FRUIT_SIZE, Motion, generate_motion
+from .motion import LEAVE_DISTANCE, MAX_FRUIT_SIZE, Motion, calibration_motion, generate_motion
 from .onboard import OnboardRenderer
 from .presets import Preset, get_preset
 
@@ -141,13 +141,15 @@ def simulate(
     seed: int = 0,
     n_tasks: int | None = None,
     n_external: int | None = None,
+    finger_dropout: float | None = None,
+    storage_occluded: bool | None = None,
     overwrite: bool = False,
     workers: int | None = None,
     progress: ProgressFn = no_progress,
 ) -> SimulationResult:
     """Render a session into ``out_dir`` (written to a temporary folder beside it,
     renamed at the end). The same arguments give the same files."""
-    p = preset if isinstance(preset, Preset) else get_preset(preset, n_tasks, n_external)
+    p = preset if isinstance(preset, Preset) else get_preset(preset, n_tasks, n_external, finger_dropout, storage_occluded)
     out = Path(out_dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
         raise InputError(f"{out}: already exists and is not empty (pass --overwrite to replace it)")
@@ -203,8 +205,12 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
     w, h = p.onboard_size
     onboard_cam = UMI_GOPRO_2_7K.scaled(w, h)
     n_onboard = int(np.floor(motion.duration * p.onboard_fps)) + 1
-    onboard = OnboardRenderer(onboard_cam, scene, motion, p.onboard_fps, seed)
+    onboard = OnboardRenderer(onboard_cam, scene, motion, p.onboard_fps, seed, p.finger_dropout, p.storage_occluded)
     jobs = [VideoJob("on-board video", onboard, n_onboard, root / "onboard/video.mp4", p.onboard_fps)]
+    cal = calibration_motion(rng, motion)
+    cal_renderer = OnboardRenderer(onboard_cam, scene, cal, p.onboard_fps, seed + 1)
+    n_cal = int(np.floor(cal.duration * p.onboard_fps)) + 1
+    jobs.append(VideoJob("gripper calibration", cal_renderer, n_cal, root / "onboard/gripper_calibration.mp4", p.onboard_fps))
     n_ext = {}
     for rig in scene.rigs:
         r = ExternalRenderer(rig, scene, motion, clock_offsets[rig.name], seed, blackouts)
@@ -260,6 +266,7 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
         "onboard": {
             "video": "onboard/video.mp4",
             "intrinsics": "calibration/gopro_intrinsics_2_7k.json",
+            "gripper_calibration": "onboard/gripper_calibration.mp4",
             "imu": {
                 "source": "json",
                 "path": "onboard/imu_data.json",

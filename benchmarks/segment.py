@@ -1,0 +1,121 @@
+"""Marker detection speed of ``agrumi segment`` against UMI's approach.
+
+Baseline (UMI's scripts/detect_aruco.py, in one process): every frame decoded
+by PyAV, ArucoDetector over the whole image at full resolution, each marker's
+pose from cv2.fisheye.undistortPoints and solvePnP. agrumi: TrackingDetector
+(windows around the last sightings, coarse-to-fine for lost markers, a full
+search every 30 frames) on both cores, poses from bearing vectors.
+
+Both run in the same process on the same video; figures are medians of
+``--repeat`` runs. Also reported: the share of the baseline's finger-marker
+detections agrumi keeps, their corner agreement, and frames/s on the same
+video upscaled to 2704x2028 (the GoPro's 2.7K).
+
+    python benchmarks/segment.py [SESSION] [--repeat 3] [--frames-2k7 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+
+from agrumi.config import load_session
+from agrumi.markers import aruco_detector, aruco_object_corners, detect_aruco
+from agrumi.segment import detect_video
+from agrumi.sim.session import simulate
+from agrumi.video import VideoReader, VideoWriter
+
+
+def umi_baseline(session, video: Path, ids: dict[int, float]) -> list[dict]:
+    """UMI's detect_aruco.py loop: decode, detect on the whole frame, fisheye
+    undistortPoints + PnP per marker."""
+    with VideoReader(video) as r:
+        cam = session.onboard_camera(r.width, r.height)
+    det = aruco_detector(session.config.gripper.dictionary)
+    out = []
+    with av.open(str(video)) as c:
+        s = c.streams.video[0]
+        s.thread_type = "AUTO"
+        for frame in c.decode(s):
+            img = frame.to_ndarray(format="rgb24")
+            tags = {}
+            for mid, corners in detect_aruco(det, cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)).items():
+                if mid not in ids:
+                    continue
+                und = cv2.fisheye.undistortPoints(corners.reshape(-1, 1, 2), cam.K, cam.D, P=cam.K)
+                ok, rvec, tvec = cv2.solvePnP(aruco_object_corners(ids[mid]), und, cam.K, np.zeros(5), flags=cv2.SOLVEPNP_IPPE_SQUARE)
+                tags[mid] = {"rvec": rvec.ravel(), "tvec": tvec.ravel(), "corners": corners}
+            out.append(tags)
+    return out
+
+
+def timed(fn, repeat: int):
+    times, result = [], None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), result
+
+
+def compare(base: list[dict], ours: list[dict], finger_ids) -> tuple[float, float]:
+    kept = total = 0
+    errs = []
+    for b, o in zip(base, ours):
+        for mid in finger_ids:
+            if mid in b:
+                total += 1
+                if mid in o:
+                    kept += 1
+                    errs.append(np.abs(b[mid]["corners"] - o[mid]["corners"]).max())
+    return kept / max(total, 1), float(np.max(errs)) if errs else float("nan")
+
+
+def upscaled(video: Path, out: Path, n: int, size=(2704, 2028)) -> Path:
+    with VideoReader(video) as r, VideoWriter(out, *size, r.fps) as w:
+        for i, f in enumerate(r.frames()):
+            if i >= n:
+                break
+            w.write(cv2.resize(f, size, interpolation=cv2.INTER_CUBIC))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("session", nargs="?", type=Path)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--frames-2k7", type=int, default=300)
+    a = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = a.session or simulate(Path(tmp) / "paper", "paper", seed=0).path
+        s = load_session(root)
+        g = s.config.gripper
+        ids = {g.left_finger.id: g.left_finger.size_m, g.right_finger.id: g.right_finger.size_m, s.config.storage_marker.id: s.config.storage_marker.size_m}
+        fingers = (g.left_finger.id, g.right_finger.id)
+        noop = lambda *x: None  # noqa: E731
+        videos = [("paper", s.path(s.config.onboard.video))]
+        videos.append(("2704x2028", upscaled(videos[0][1], Path(tmp) / "v2k7.mp4", a.frames_2k7)))
+        print(f"# segment detection benchmark ({len(__import__('os').sched_getaffinity(0))} cores, OpenCV {cv2.__version__}), median of {a.repeat}\n")
+        print("| video | frames | UMI baseline (s) | agrumi (s) | speed-up | baseline frames/s | agrumi frames/s | finger detections kept | max corner diff (px) |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for name, video in videos:
+            tb, base = timed(lambda: umi_baseline(s, video, ids), a.repeat)
+            to, ours = timed(lambda: detect_video(s, video, ids, "x", noop).tag_dicts, a.repeat)
+            kept, cdiff = compare(base, ours, fingers)
+            n = len(base)
+            with VideoReader(video) as r:
+                res = f"{r.width}x{r.height}"
+            print(f"| {name} {res} | {n} | {tb:.2f} | {to:.2f} | {tb / to:.2f}x | {n / tb:.1f} | {n / to:.1f} | {kept:.2%} | {cdiff:.3f} |")
+            sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()

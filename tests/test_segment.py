@@ -1,0 +1,132 @@
+"""agrumi segment on simulated sessions, against groundtruth/events.json."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+
+from agrumi.errors import InputError
+from agrumi.formats import read_csv, read_json, read_tag_detection_pkl, read_tum
+from agrumi.segment import run_segment, umi_gripper_width
+from agrumi.sim.session import simulate
+
+
+@pytest.fixture(scope="module")
+def dropout_session(tmp_path_factory):
+    """Quick preset, seed 2, finger markers unreadable in 20 % of frames."""
+    return simulate(tmp_path_factory.mktemp("seg") / "dropout", "quick", seed=2, finger_dropout=0.2).path
+
+
+@pytest.fixture(scope="module")
+def occluded_session(tmp_path_factory):
+    """Quick preset, seed 3, a leaf swaying in front of the storage marker."""
+    return simulate(tmp_path_factory.mktemp("seg") / "occluded", "quick", seed=3, storage_occluded=True).path
+
+
+def check_against_truth(root, result, max_frames=2):
+    gt = read_json(root / "groundtruth/events.json")["tasks"]
+    found = result.tasks
+    assert len(found) == len(gt), ([(t.start_frame, t.end_frame) for t in found], [(t["start_frame"], t["end_frame"]) for t in gt])
+    for f, t in zip(found, gt):
+        assert f.complete
+        assert abs(f.start_frame - t["start_frame"]) <= max_frames, (f, t)
+        assert abs(f.end_frame - t["end_frame"]) <= max_frames, (f, t)
+    sig = read_csv(root / "output/signals.csv", ["t", "width_m", "storage_distance_m"])
+    w_true = read_csv(root / "groundtruth/gripper_width.csv", ["t", "width_m"])["width_m"]
+    ok = np.isfinite(sig["width_m"])
+    width_err = np.median(np.abs(sig["width_m"][ok] - w_true[ok]))
+    _, xyz, _ = read_tum(root / "groundtruth/trajectory.tum")
+    st = np.asarray(read_json(root / "groundtruth/imu.json")["T_world_storage"])[:3, 3]
+    d_true = np.linalg.norm(xyz - st, axis=1)
+    okd = np.isfinite(sig["storage_distance_m"])
+    dist_err = np.median(np.abs(sig["storage_distance_m"][okd] - d_true[okd]))
+    return width_err, dist_err
+
+
+def test_segments_match_ground_truth(quick_session):
+    """Every task found, none spurious, boundaries within 2 frames; width within
+    2 mm and storage distance within 1 cm (medians)."""
+    r = run_segment(quick_session)
+    width_err, dist_err = check_against_truth(quick_session, r)
+    assert width_err < 0.002 and dist_err < 0.01, (width_err, dist_err)
+    assert r.calibration.source == "calibration clip"
+    seg = json.loads((quick_session / "output/segments.json").read_text())
+    assert [t["start_frame"] for t in seg["tasks"]] == [t.start_frame for t in r.tasks]
+    q = seg["tasks"][0]["quality"]
+    assert q["left_finger_detection_rate"] > 0.95 and q["left_finger_longest_gap_s"] < 0.2
+    assert (quick_session / "output/segments.png").stat().st_size > 10_000
+
+
+def test_segments_with_20_percent_finger_dropouts(dropout_session):
+    """The same accuracy when finger markers are missing in 20 % of frames."""
+    r = run_segment(dropout_session)
+    assert 0.7 < r.detection_rates["left_finger"] < 0.9
+    width_err, dist_err = check_against_truth(dropout_session, r)
+    assert width_err < 0.002 and dist_err < 0.01
+
+
+def storage_in_view(root) -> np.ndarray:
+    """Frames where the storage marker is near (< 60 cm), central (< 35 deg off
+    axis) and facing the camera (< 60 deg): where a clear view finds it."""
+    from agrumi.geometry import invert, transform_from_pose
+
+    _, xyz, q = read_tum(root / "groundtruth/trajectory.tum")
+    T_W_st = np.asarray(read_json(root / "groundtruth/imu.json")["T_world_storage"])
+    out = []
+    for p, qq in zip(xyz, q):
+        T = invert(transform_from_pose(p, qq)) @ T_W_st
+        v = T[:3, 3]
+        d = np.linalg.norm(v)
+        out.append(d < 0.6 and np.degrees(np.arccos(v[2] / d)) < 35 and np.degrees(np.arccos(-T[:3, 2] @ v / d)) < 60)
+    return np.array(out)
+
+
+def test_segments_with_the_storage_marker_partly_occluded(occluded_session):
+    """The same accuracy when a leaf hides the storage marker part of the time."""
+    r = run_segment(occluded_session)
+    seen = read_csv(occluded_session / "output/signals.csv", ["storage"])["storage"] > 0
+    in_view = storage_in_view(occluded_session)
+    assert seen[in_view].mean() < 0.8  # the leaf really hides it
+    width_err, dist_err = check_against_truth(occluded_session, r)
+    assert width_err < 0.002 and dist_err < 0.01
+
+
+def test_demo_calibration_without_a_clip(quick_session, tmp_path):
+    """Without a gripper-calibration clip the width is calibrated from the demo
+    itself (its open state), still within 2 mm of the truth."""
+    root = tmp_path / "s"
+    shutil.copytree(quick_session, root)
+    cfg = yaml.safe_load((root / "session.yaml").read_text())
+    del cfg["onboard"]["gripper_calibration"]
+    (root / "session.yaml").write_text(yaml.safe_dump(cfg))
+    r = run_segment(root)
+    assert r.calibration.source == "demo"
+    width_err, _ = check_against_truth(root, r)
+    assert width_err < 0.002
+
+
+def test_width_matches_umis_formula_on_the_same_detections(quick_session):
+    """tag_detection.pkl is UMI's layout, and UMI's get_gripper_width on it gives
+    our raw width."""
+    frames = read_tag_detection_pkl(quick_session / "output/tag_detection.pkl")
+    sig = read_csv(quick_session / "output/signals.csv", ["width_raw_m"])
+    assert set(frames[0]) == {"frame_idx", "time", "tag_dict"}
+    assert set(next(iter(frames[0]["tag_dict"].values()))) == {"rvec", "tvec", "corners"}
+    w = np.array([umi_gripper_width(f["tag_dict"], 0, 1) or np.nan for f in frames])
+    np.testing.assert_allclose(w, sig["width_raw_m"], atol=1e-9, equal_nan=True)
+
+
+def test_no_finger_markers_is_a_clear_error(quick_session, tmp_path):
+    """A session whose video shows no finger markers names the ids, the dictionary
+    and how much of the video was checked."""
+    root = tmp_path / "s"
+    shutil.copytree(quick_session, root)
+    cfg = yaml.safe_load((root / "session.yaml").read_text())
+    cfg["gripper"]["left_finger"]["id"], cfg["gripper"]["right_finger"]["id"] = 40, 41
+    (root / "session.yaml").write_text(yaml.safe_dump(cfg))
+    with pytest.raises(InputError, match=r"no finger marker \(ids 40 and 41, DICT_4X4_50\) found in any of the \d+ frames"):
+        run_segment(root)
