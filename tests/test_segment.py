@@ -130,3 +130,54 @@ def test_no_finger_markers_is_a_clear_error(quick_session, tmp_path):
     (root / "session.yaml").write_text(yaml.safe_dump(cfg))
     with pytest.raises(InputError, match=r"no finger marker \(ids 40 and 41, DICT_4X4_50\) found in any of the \d+ frames"):
         run_segment(root)
+
+
+def test_tracking_detector_keeps_the_full_search_detections(quick_session):
+    """The fast path (windows, coarse-to-fine, two threads) keeps >= 99 % of the
+    finger detections of a full-resolution search of every frame, corners within 0.5 px."""
+    from agrumi.config import load_session
+    from agrumi.segment import detect_video
+
+    s = load_session(quick_session)
+    ids = {0: 0.016, 1: 0.016, 12: 0.16}
+    fast = detect_video(s, s.path(s.config.onboard.video), ids, "x", lambda *a: None, fast=True, threads=2)
+    full = detect_video(s, s.path(s.config.onboard.video), ids, "x", lambda *a: None, fast=False, threads=1)
+    base = [(f, b[k], k) for f, b in zip(fast.tag_dicts, full.tag_dicts) for k in (0, 1) if k in b]
+    kept = [k in f for f, _, k in base]
+    assert len(base) > 1000 and np.mean(kept) >= 0.99
+    diff = np.array([np.abs(f[k]["corners"] - b["corners"]).max() for f, b, k in base if k in f])
+    # at this small resolution a handful of frames settle on another sub-pixel corner
+    assert np.mean(diff > 0.5) < 0.005 and np.percentile(diff, 99) < 0.05, (diff.max(), np.mean(diff > 0.5))
+
+
+def test_cli_segment_with_clips_and_suggestions(quick_session):
+    """`agrumi segment --clips --suggest` writes one clip per task and explains
+    each suggested threshold."""
+    from typer.testing import CliRunner
+
+    from agrumi.cli import app
+
+    res = CliRunner().invoke(app, ["segment", str(quick_session), "--clips", "--suggest"])
+    assert res.exit_code == 0, res.output
+    assert "max_fruit_size_m =" in res.output and "storage_leave_distance_m =" in res.output
+    clips = sorted((quick_session / "output/clips").glob("task_*.mp4"))
+    assert len(clips) == 2
+    from agrumi.video import VideoReader
+
+    seg = json.loads((quick_session / "output/segments.json").read_text())["tasks"]
+    with VideoReader(clips[0]) as r:
+        assert sum(1 for _ in r.frames(gray=True)) == seg[0]["end_frame"] - seg[0]["start_frame"] + 1
+
+
+def test_unreadable_video_is_a_clear_error(quick_session, tmp_path):
+    """A video file that is not a video stops with one line naming it."""
+    from typer.testing import CliRunner
+
+    from agrumi.cli import app
+
+    root = tmp_path / "s"
+    shutil.copytree(quick_session, root)
+    (root / "onboard/video.mp4").write_bytes(b"not a video at all")
+    res = CliRunner().invoke(app, ["segment", str(root), "--quiet"])
+    assert res.exit_code == 1
+    assert "video.mp4" in res.output and "not a readable video" in res.output and "Traceback" not in res.output

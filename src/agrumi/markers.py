@@ -43,6 +43,9 @@ def aruco_detector(dictionary: "str | cv2.aruco.Dictionary", subpixel: bool = Tr
     params = cv2.aruco.DetectorParameters()
     if subpixel:
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        # converge to 0.01 px, not OpenCV's 0.1: corners then do not depend on
+        # where the refinement started (a window or the whole frame)
+        params.cornerRefinementMinAccuracy = 0.01
     d = aruco_dictionary(dictionary) if isinstance(dictionary, str) else dictionary
     return cv2.aruco.ArucoDetector(d, params)
 
@@ -170,8 +173,13 @@ class TrackingDetector:
     """
 
     def __init__(self, dictionary, ids: set[int], coarse_width: int = 480, margin: float = 0.8, full_every: int = 30,
-                 memory: int = 90, coarse_every: int = 2):
+                 memory: int = 90, coarse_every: int = 3):
         self.fine = aruco_detector(dictionary)
+        self.window_det = aruco_detector(dictionary)
+        self.window_params = cv2.aruco.DetectorParameters()
+        self.window_params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        self.window_params.cornerRefinementMinAccuracy = 0.01
+        self.window_params.adaptiveThreshWinSizeStep = 20  # two threshold passes, not three
         self.coarse_det = aruco_detector(dictionary, subpixel=False)
         self.ids, self.coarse_width, self.margin = set(ids), coarse_width, margin
         self.full_every, self.memory, self.coarse_every = full_every, memory, coarse_every
@@ -185,9 +193,13 @@ class TrackingDetector:
         x1, y1 = np.minimum(np.ceil(hi + pad).astype(int), [shape[1], shape[0]])
         return y0, y1, x0, x1
 
-    def _in_window(self, gray: np.ndarray, win: tuple[int, int, int, int]) -> dict[int, np.ndarray]:
+    def _in_window(self, gray: np.ndarray, win: tuple[int, int, int, int], perimeter: float) -> dict[int, np.ndarray]:
+        """Detect in a window, ignoring candidates much smaller than the marker
+        expected there (most of ArucoDetector's time goes into candidates)."""
         y0, y1, x0, x1 = win
-        found = detect_aruco(self.fine, np.ascontiguousarray(gray[y0:y1, x0:x1]))
+        self.window_params.minMarkerPerimeterRate = float(np.clip(0.5 * perimeter / max(y1 - y0, x1 - x0), 0.03, 2.0))
+        self.window_det.setDetectorParameters(self.window_params)
+        found = detect_aruco(self.window_det, np.ascontiguousarray(gray[y0:y1, x0:x1]))
         return {k: v + [x0, y0] for k, v in found.items()}
 
     def __call__(self, gray: np.ndarray) -> dict[int, np.ndarray]:
@@ -208,7 +220,8 @@ class TrackingDetector:
         for mid, (c, _) in self.last.items():
             if mid in out:
                 continue
-            found = self._in_window(gray, self._window(c, gray.shape, self.margin))
+            perimeter = float(np.sum(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
+            found = self._in_window(gray, self._window(c, gray.shape, self.margin), perimeter)
             out.update({k: v for k, v in found.items() if k in self.ids})
         missing = self.ids - set(out)
         # Lost markers are looked for on a ~coarse_width-wide image every few calls:
@@ -218,7 +231,9 @@ class TrackingDetector:
             small = cv2.resize(gray, None, fx=1 / f, fy=1 / f, interpolation=cv2.INTER_AREA) if f > 1 else gray
             for mid, c in detect_aruco(self.coarse_det, small).items():
                 if mid in missing:
-                    found = self._in_window(gray, self._window(c * f, gray.shape, 0.5))
+                    cf = c * f
+                    perimeter = float(np.sum(np.linalg.norm(cf - np.roll(cf, 1, axis=0), axis=1)))
+                    found = self._in_window(gray, self._window(cf, gray.shape, 0.5), perimeter)
                     if mid in found:
                         out[mid] = found[mid]
         return out

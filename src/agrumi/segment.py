@@ -88,10 +88,11 @@ def detect_video(session: Session, video: Path, ids: dict[int, float], label: st
             full = [aruco_detector(cfg.gripper.dictionary) for _ in range(threads)]
             finders = [lambda g, d=d: {k: v for k, v in detect_aruco(d, g).items() if k in ids} for d in full]
 
-        def work(k: int, frame: np.ndarray) -> dict:
-            gray = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
-            if mask is not None:
-                gray[mask > 0] = 0
+        keep = None if mask is None else cv2.bitwise_not(mask)
+
+        def work(k: int, gray: np.ndarray) -> dict:
+            if keep is not None:
+                gray = cv2.bitwise_and(gray, keep)
             tags = {}
             for mid, corners in finders[k](gray).items():
                 pose = marker_pose(corners, ids[mid], cam)
@@ -104,7 +105,7 @@ def detect_video(session: Session, video: Path, ids: dict[int, float], label: st
         tag_dicts: list[dict] = []
         n = r.n_frames or 0
         try:
-            for i, frame in enumerate(r.frames()):
+            for i, frame in enumerate(r.frames(gray=True)):
                 pending.append(pools[i % threads].submit(work, i % threads, frame))
                 while len(pending) > 2 * threads:
                     tag_dicts.append(pending.popleft().result())

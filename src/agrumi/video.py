@@ -83,11 +83,19 @@ class VideoReader:
         self.height = self._stream.codec_context.height
         self.n_frames = self._stream.frames
 
-    def frames(self) -> Iterator[np.ndarray]:
-        """RGB frames in decode order."""
+    def frames(self, gray: bool = False) -> Iterator[np.ndarray]:
+        """Frames in decode order: RGB (H, W, 3), or with ``gray`` the luma plane
+        (H, W), which is what marker detection needs and costs no conversion."""
+        self._stream.thread_type = "AUTO"  # let FFmpeg decode on every core
         try:
             for frame in self._container.decode(self._stream):
-                yield frame.to_ndarray(format="rgb24")
+                if gray and frame.format.name in ("yuv420p", "yuvj420p", "yuv422p", "yuv444p", "nv12"):
+                    y = frame.planes[0]
+                    yield np.frombuffer(y, np.uint8).reshape(y.height, y.line_size)[:, : y.width]
+                elif gray:
+                    yield frame.to_ndarray(format="gray")
+                else:
+                    yield frame.to_ndarray(format="rgb24")
         except av.FFmpegError as e:
             raise FormatError(f"{self.path}: decoding failed ({e})") from None
 
