@@ -115,6 +115,28 @@ def main() -> None:
                 res = f"{r.width}x{r.height}"
             print(f"| {name} {res} | {n} | {tb:.2f} | {to:.2f} | {tb / to:.2f}x | {n / tb:.1f} | {n / to:.1f} | {kept:.2%} | {cdiff:.3f} |")
             sys.stdout.flush()
+        accuracy(root)
+
+
+def accuracy(root: Path) -> None:
+    """run_segment on the session against its ground truth."""
+    from agrumi.formats import read_csv, read_json, read_tum
+    from agrumi.segment import run_segment
+
+    r = run_segment(root)
+    gt = read_json(root / "groundtruth/events.json")["tasks"]
+    sig = read_csv(root / "output/signals.csv", ["width_m", "storage_distance_m"])
+    w_true = read_csv(root / "groundtruth/gripper_width.csv", ["width_m"])["width_m"]
+    _, xyz, _ = read_tum(root / "groundtruth/trajectory.tum")
+    st = np.asarray(read_json(root / "groundtruth/imu.json")["T_world_storage"])[:3, 3]
+    d_true = np.linalg.norm(xyz - st, axis=1)
+    ok, okd = np.isfinite(sig["width_m"]), np.isfinite(sig["storage_distance_m"])
+    pairs = list(zip(r.tasks, gt))
+    print("\n| tasks found / true | max start error (frames) | max end error (frames) | width error, median (mm) | storage distance error, median (mm) |")
+    print("|---|---|---|---|---|")
+    print(f"| {len(r.tasks)} / {len(gt)} | {max(abs(f.start_frame - t['start_frame']) for f, t in pairs)} | "
+          f"{max(abs(f.end_frame - t['end_frame']) for f, t in pairs)} | {np.median(np.abs(sig['width_m'][ok] - w_true[ok])) * 1e3:.2f} | "
+          f"{np.median(np.abs(sig['storage_distance_m'][okd] - d_true[okd])) * 1e3:.2f} |")
 
 
 if __name__ == "__main__":

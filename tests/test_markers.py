@@ -59,3 +59,15 @@ def test_marker_pose_is_right_over_the_whole_fisheye_image(off_axis_deg):
     _, _, tv = cv2.solvePnP(aruco_object_corners(0.05), und, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
     naive_err = np.linalg.norm(tv.ravel() - c)
     assert (naive_err > 0.1) == (off_axis_deg > 90)
+
+
+def test_face_on_marker_gives_a_finite_pose():
+    """A marker seen exactly face-on along its bearing (OpenCV's IPPE_SQUARE returns
+    NaN there) still gets its true pose: the finger markers face the lens like that."""
+    from agrumi.sim.scene import finger_marker_poses
+
+    cam = UMI_GOPRO_2_7K.scaled(480, 360)
+    for T in finger_marker_poses(0.07):
+        corners, _ = cam.project(aruco_object_corners(0.016) @ T[:3, :3].T + T[:3, 3])
+        p = marker_pose(corners, 0.016, cam)
+        np.testing.assert_allclose(p["tvec"], T[:3, 3], atol=1e-8)

@@ -181,3 +181,34 @@ def test_unreadable_video_is_a_clear_error(quick_session, tmp_path):
     res = CliRunner().invoke(app, ["segment", str(root), "--quiet"])
     assert res.exit_code == 1
     assert "video.mp4" in res.output and "not a readable video" in res.output and "Traceback" not in res.output
+
+
+def test_width_matches_umis_own_pose_on_the_same_corners(quick_session):
+    """UMI's pipeline (fisheye undistortPoints, then PnP, then get_gripper_width) on
+    our detected corners gives our width to within a fraction of a millimetre:
+    the finger markers sit well inside 90 deg, where both pose methods are right;
+    they weigh the corner noise differently (IPPE on different planes)."""
+    import cv2
+
+    from agrumi.config import load_session
+    from agrumi.markers import aruco_object_corners
+
+    s = load_session(quick_session)
+    cam = s.onboard_camera(480, 360)
+    frames = read_tag_detection_pkl(quick_session / "output/tag_detection.pkl")
+    ours, umi = [], []
+    for f in frames[::5]:
+        td = f["tag_dict"]
+        umi_td = {}
+        for mid in (0, 1):
+            if mid in td:
+                und = cv2.fisheye.undistortPoints(td[mid]["corners"].reshape(-1, 1, 2), cam.K, cam.D, P=cam.K)
+                _, rvec, tvec = cv2.solvePnP(aruco_object_corners(0.016), und, cam.K, np.zeros(5), flags=cv2.SOLVEPNP_IPPE_SQUARE)
+                umi_td[mid] = {"tvec": tvec.ravel()}
+        a, b = umi_gripper_width(td, 0, 1), umi_gripper_width(umi_td, 0, 1)
+        if a is not None and b is not None:
+            ours.append(a)
+            umi.append(b)
+    assert len(ours) > 150
+    diff = np.abs(np.array(ours) - np.array(umi))
+    assert np.median(diff) < 5e-4 and diff.max() < 1e-3, (np.median(diff), diff.max())

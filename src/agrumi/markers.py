@@ -96,6 +96,9 @@ def _virtual_view(bearings: np.ndarray) -> np.ndarray:
     """R_virtual_cam of a virtual pinhole looking along the mean of the bearings, so
     that every bearing of a marker has z > 0 there even past 90 deg off axis."""
     z = bearings.mean(axis=0)
+    # Off the centre a little: a square seen face-on exactly along the axis is
+    # a degenerate input for OpenCV's IPPE_SQUARE (it returns NaN).
+    z = z + 0.3 * (bearings[0] - z)
     z /= np.linalg.norm(z)
     helper = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
     x = np.cross(helper, z)
@@ -116,8 +119,12 @@ def planar_pose_candidates(bearings: np.ndarray, object_corners: np.ndarray) -> 
     bv = bearings @ Rv.T
     xy = (bv[:, :2] / bv[:, 2:3]).reshape(-1, 1, 2)
     _, rvecs, tvecs, _ = cv2.solvePnPGeneric(object_corners, xy, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    sols = [(rv, tv) for rv, tv in zip(rvecs, tvecs) if np.isfinite(rv).all() and np.isfinite(tv).all()]
+    if not sols:  # still degenerate: one solution from SQPnP
+        ok, rv, tv = cv2.solvePnP(object_corners, xy, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
+        sols = [(rv, tv)] if ok else []
     out = []
-    for rv, tv in zip(rvecs, tvecs):
+    for rv, tv in sols:
         R = Rv.T @ cv2.Rodrigues(rv)[0]
         t = Rv.T @ tv.ravel()
         pred = object_corners @ R.T + t
