@@ -52,6 +52,15 @@ def _fail(e: AgrumiError) -> None:
     raise typer.Exit(1)
 
 
+def _run(quiet: bool, fn, *args, **kwargs):
+    """Call a library function with progress bars; a known error becomes one line and exit 1."""
+    try:
+        with _progress(quiet) as progress:
+            return fn(*args, progress=progress, **kwargs)
+    except AgrumiError as e:
+        _fail(e)
+
+
 def _version(value: bool) -> None:
     if value:
         out.print(f"agrumi {__version__}")
@@ -78,12 +87,8 @@ def simulate(
     """Render a complete simulated session with ground truth."""
     from .sim.session import simulate as run
 
-    try:
-        with _progress(quiet) as progress:
-            r = run(out_dir, preset, seed=seed, n_tasks=tasks, n_external=cameras, finger_dropout=finger_dropout,
-                    storage_occluded=storage_occluded or None, overwrite=overwrite, progress=progress)
-    except AgrumiError as e:
-        _fail(e)
+    r = _run(quiet, run, out_dir, preset, seed=seed, n_tasks=tasks, n_external=cameras, finger_dropout=finger_dropout,
+             storage_occluded=storage_occluded or None, overwrite=overwrite)
     if not quiet:
         ext = ", ".join(f"{k} {v}" for k, v in r.external_frames.items())
         out.print(f"Wrote {r.path}: {r.duration_s:.1f} s, {r.n_tasks} tasks, on-board {r.onboard_frames} frames, {ext} frames.")
@@ -99,11 +104,7 @@ def segment(
     """Split the continuous on-board video into task samples."""
     from .segment import run_segment
 
-    try:
-        with _progress(quiet) as progress:
-            r = run_segment(session, clips=clips, suggest=suggest, progress=progress)
-    except AgrumiError as e:
-        _fail(e)
+    r = _run(quiet, run_segment, session, clips=clips, suggest=suggest)
     if quiet:
         return
     _print_tasks(r)
@@ -137,11 +138,7 @@ def demo(
     """Simulate a session and run every pipeline stage on it."""
     from .pipeline import run_demo
 
-    try:
-        with _progress(quiet) as progress:
-            r = run_demo(out_dir, preset=preset, seed=seed, progress=progress)
-    except AgrumiError as e:
-        _fail(e)
+    r = _run(quiet, run_demo, out_dir, preset=preset, seed=seed)
     if quiet:
         return
     s = r.simulation
