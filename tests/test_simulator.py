@@ -5,7 +5,6 @@ These are the properties later stages rely on, checked on one quick session.
 
 from __future__ import annotations
 
-import json
 
 import cv2
 import numpy as np

@@ -13,12 +13,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..camera import PinholeCamera
 from ..geometry import invert
 from . import scene as sc
 from .motion import Motion
 from .onboard import add_sensor_noise, brightness
-from .raycast import Canvas, Rays, cast_quad, cast_sphere, quad_shade, sky
+from .raycast import Canvas, Rays, cast_quad, quad_shade, sky
 
 
 class ExternalRenderer:

@@ -48,7 +48,6 @@ def synthesize_imu(
     rng: np.random.Generator,
     motion: Motion,
     T_imu_cam: np.ndarray,
-    R_S_W: np.ndarray,
     noise: ImuNoise,
     nominal_rate: float = 200.0,
 ) -> tuple[ImuData, ImuTruth]:

@@ -114,7 +114,6 @@ def generate_motion(rng: np.random.Generator, scene: Scene, preset: Preset) -> M
     def dur(lo: float, hi: float) -> float:
         return float(rng.uniform(lo, hi) * pace)
 
-    storage = scene.T_S_storage[:3, 3]
     keys: list[Keyframe] = []
     tasks: list[TaskTruth] = []
     open_w = MAX_WIDTH - rng.uniform(0.0, 0.002)

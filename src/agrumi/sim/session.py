@@ -189,7 +189,7 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
     motion = generate_motion(rng, scene, p)
     T_W_S = invert(scene.T_S_W)
     noise = ImuNoise()
-    imu, imu_truth = synthesize_imu(rng, motion, UMI_GOPRO_T_IMU_CAM, T_W_S[:3, :3], noise)
+    imu, imu_truth = synthesize_imu(rng, motion, UMI_GOPRO_T_IMU_CAM, noise)
     clock_offsets = {r.name: float(-rng.uniform(0.1, 1.0)) for r in scene.rigs}
     start_date = dt.datetime(2026, 6, 1, 9, 0, 0, tzinfo=dt.timezone.utc) + dt.timedelta(seconds=int(rng.integers(0, 8 * 3600)))
     blackouts = []
