@@ -42,8 +42,7 @@ def per_camera(preset_name: str, n: int, seed: int = 0) -> list[tuple[str, str, 
     motion = generate_motion(rng, scene, p)
     cams = [("on-board", OnboardRenderer(UMI_GOPRO_2_7K.scaled(*p.onboard_size), scene, motion, p.onboard_fps, seed), p.onboard_fps, (18, "superfast"))]
     for rig in scene.rigs:
-        r = ExternalRenderer(rig, scene, motion, -0.5, seed)
-        r.fps = p.external_fps
+        r = ExternalRenderer(rig, scene, motion, -0.5, seed, fps=p.external_fps)
         cams.append((rig.name, r, p.external_fps, (20, "ultrafast")))
     rows = []
     for name, r, fps, (crf, enc_preset) in cams:

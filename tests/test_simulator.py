@@ -214,3 +214,23 @@ def test_each_camera_sees_the_other_cameras_tag_at_its_true_pose(quick_session):
         # a 20 cm tag at 2 m spans ~45 px here: its out-of-plane tilt is only
         # known to a few degrees, its position to about a centimetre
         assert pos_m < 0.03 and rot_deg < 8.0, (name, pos_m, rot_deg)
+
+
+@pytest.mark.parametrize("n_cameras", [2, 3, 4])
+def test_every_external_camera_is_tied_into_the_rig(n_cameras):
+    """With 2 to 4 cameras, each camera's view holds another camera's tag and the
+    sight graph is connected, so one common frame can be found for all of them."""
+    from agrumi.sim.scene import build_scene, rig_visibility
+
+    scene = build_scene(np.random.default_rng(4), 2, (1280, 720), n_cameras)
+    seen = rig_visibility(scene)
+    names = [r.name for r in scene.rigs]
+    reach, todo = {"cam0"}, ["cam0"]
+    while todo:
+        a = todo.pop()
+        for b in names:
+            if b not in reach and (seen[(a, b)] or seen[(b, a)]):
+                reach.add(b)
+                todo.append(b)
+    assert reach == set(names), seen
+    assert all(any(seen[(a, b)] for b in names if b != a) for a in names), seen

@@ -22,8 +22,8 @@ from .raycast import Canvas, Rays, cast_quad, quad_shade, sky
 
 class ExternalRenderer:
     def __init__(self, rig: sc.ExternalRig, scene: sc.Scene, motion: Motion, clock_offset: float, seed: int,
-                 blackouts: list[tuple[float, float]] | None = None):
-        self.rig, self.scene, self.motion, self.seed = rig, scene, motion, seed
+                 blackouts: list[tuple[float, float]] | None = None, fps: float = 30.0):
+        self.rig, self.scene, self.motion, self.seed, self.fps = rig, scene, motion, seed, fps
         self.clock_offset = clock_offset
         self.blackouts = blackouts or []
         cam = rig.camera
@@ -205,8 +205,6 @@ class ExternalRenderer:
     def session_time(self, index: int) -> float:
         """Session time of frame ``index``: camera time index / fps plus the clock offset."""
         return index / self.fps + self.clock_offset
-
-    fps = 30.0
 
     def render(self, index: int) -> np.ndarray:
         t = self.session_time(index)

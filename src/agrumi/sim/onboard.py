@@ -59,7 +59,6 @@ class OnboardRenderer:
         self.phases = rng.uniform(0, 2 * np.pi, 2)
         self.exposure0 = rng.uniform(1 / 600, 1 / 400)
         self.world_quads = [(q, quad_shade(q), q.name in ("wall", "ground")) for q in scene.quads + scene.tag_quads]
-        self.finger_quads = {}
 
     # -- geometry helpers -------------------------------------------------------------
     def _window(self, pts_cam: np.ndarray, margin: int = 3) -> tuple[int, int, int, int] | None:

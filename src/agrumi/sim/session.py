@@ -213,8 +213,7 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
     jobs.append(VideoJob("gripper calibration", cal_renderer, n_cal, root / "onboard/gripper_calibration.mp4", p.onboard_fps))
     n_ext = {}
     for rig in scene.rigs:
-        r = ExternalRenderer(rig, scene, motion, clock_offsets[rig.name], seed, blackouts)
-        r.fps = p.external_fps
+        r = ExternalRenderer(rig, scene, motion, clock_offsets[rig.name], seed, blackouts, p.external_fps)
         n_ext[rig.name] = int(np.floor((motion.duration - clock_offsets[rig.name]) * p.external_fps)) + 1
         # webcam-like streams: a lighter encoder setting, as such cameras record
         jobs.append(VideoJob(f"{rig.name} video", r, n_ext[rig.name], root / f"external/{rig.name}.mp4", p.external_fps, 20, "ultrafast"))
