@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from agrumi.config import load_session
-from agrumi.markers import aruco_detector, aruco_object_corners, detect_aruco
+from agrumi.markers import aruco_dictionary, aruco_object_corners, detect_aruco
 from agrumi.segment import detect_video
 from agrumi.sim.session import simulate
 from agrumi.video import VideoReader, VideoWriter
@@ -39,19 +39,23 @@ def umi_baseline(session, video: Path, ids: dict[int, float]) -> list[dict]:
     undistortPoints + PnP per marker."""
     with VideoReader(video) as r:
         cam = session.onboard_camera(r.width, r.height)
-    det = aruco_detector(session.config.gripper.dictionary)
+    # UMI's detect_localize_aruco_tags: OpenCV's default parameters plus
+    # sub-pixel refinement, on the RGB frame
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    det = cv2.aruco.ArucoDetector(aruco_dictionary(session.config.gripper.dictionary), params)
     out = []
     with av.open(str(video)) as c:
         s = c.streams.video[0]
-        s.thread_type = "AUTO"
+        s.thread_type = "AUTO"  # as UMI: FFmpeg on every core
         for frame in c.decode(s):
             img = frame.to_ndarray(format="rgb24")
             tags = {}
-            for mid, corners in detect_aruco(det, cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)).items():
+            for mid, corners in detect_aruco(det, img).items():
                 if mid not in ids:
                     continue
                 und = cv2.fisheye.undistortPoints(corners.reshape(-1, 1, 2), cam.K, cam.D, P=cam.K)
-                ok, rvec, tvec = cv2.solvePnP(aruco_object_corners(ids[mid]), und, cam.K, np.zeros(5), flags=cv2.SOLVEPNP_IPPE_SQUARE)
+                _, rvec, tvec = cv2.solvePnP(aruco_object_corners(ids[mid]), und, cam.K, np.zeros(5), flags=cv2.SOLVEPNP_IPPE_SQUARE)
                 tags[mid] = {"rvec": rvec.ravel(), "tvec": tvec.ravel(), "corners": corners}
             out.append(tags)
     return out
@@ -107,8 +111,8 @@ def main() -> None:
         print("| video | frames | UMI baseline (s) | agrumi (s) | speed-up | baseline frames/s | agrumi frames/s | finger detections kept | max corner diff (px) |")
         print("|---|---|---|---|---|---|---|---|---|")
         for name, video in videos:
-            tb, base = timed(lambda: umi_baseline(s, video, ids), a.repeat)
-            to, ours = timed(lambda: detect_video(s, video, ids, "x", noop).tag_dicts, a.repeat)
+            tb, base = timed(lambda v=video: umi_baseline(s, v, ids), a.repeat)
+            to, ours = timed(lambda v=video: detect_video(s, v, ids, "x", noop).tag_dicts, a.repeat)
             kept, cdiff = compare(base, ours, fingers)
             n = len(base)
             with VideoReader(video) as r:

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from agrumi.errors import FormatError
-from agrumi.formats import atomic_path, read_imu_json, read_tum, write_imu_json, write_tum
+from agrumi.formats import (
+    atomic_path,
+    read_imu_json,
+    read_tum,
+    write_imu_json,
+    write_tum,
+)
 from agrumi.imu import ImuData, ImuStream
 
 

@@ -8,7 +8,13 @@ import pytest
 
 from agrumi.camera import UMI_GOPRO_2_7K
 from agrumi.geometry import look_at
-from agrumi.markers import aruco_detector, aruco_dictionary_file, aruco_object_corners, detect_aruco, marker_pose
+from agrumi.markers import (
+    aruco_detector,
+    aruco_dictionary_file,
+    aruco_object_corners,
+    detect_aruco,
+    marker_pose,
+)
 
 
 def gold_errors(root, subpixel: bool) -> dict[str, float]:

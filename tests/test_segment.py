@@ -140,8 +140,8 @@ def test_tracking_detector_keeps_the_full_search_detections(quick_session):
 
     s = load_session(quick_session)
     ids = {0: 0.016, 1: 0.016, 12: 0.16}
-    fast = detect_video(s, s.path(s.config.onboard.video), ids, "x", lambda *a: None, fast=True, threads=2)
-    full = detect_video(s, s.path(s.config.onboard.video), ids, "x", lambda *a: None, fast=False, threads=1)
+    fast = detect_video(s, s.path(s.config.onboard.video), ids, "x", lambda *a: None, fast=True, workers=2)
+    full = detect_video(s, s.path(s.config.onboard.video), ids, "x", lambda *a: None, fast=False, workers=1)
     base = [(f, b[k], k) for f, b in zip(fast.tag_dicts, full.tag_dicts) for k in (0, 1) if k in b]
     kept = [k in f for f, _, k in base]
     assert len(base) > 1000 and np.mean(kept) >= 0.99

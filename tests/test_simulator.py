@@ -5,7 +5,6 @@ These are the properties later stages rely on, checked on one quick session.
 
 from __future__ import annotations
 
-
 import cv2
 import numpy as np
 import pytest
@@ -15,7 +14,12 @@ from agrumi.config import load_session
 from agrumi.formats import read_csv, read_imu_json, read_json, read_tum
 from agrumi.geometry import invert, transform_from_pose
 from agrumi.imu import noise_std_discrete
-from agrumi.markers import aruco_detector, apriltag_detector, apriltag_object_corners, detect_aruco
+from agrumi.markers import (
+    apriltag_detector,
+    apriltag_object_corners,
+    aruco_detector,
+    detect_aruco,
+)
 from agrumi.video import VideoReader
 
 

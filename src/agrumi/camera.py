@@ -120,9 +120,12 @@ class FisheyeCamera:
         k1, k2, k3, k4 = self.k
         for _ in range(12):
             t2 = theta * theta
-            f = self._distort(theta) - rd
+            f = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - rd
             df = 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
-            theta = np.clip(theta - f / df, 0.0, self.theta_max)
+            step = f / df
+            theta = np.minimum(np.maximum(theta - step, 0.0), self.theta_max)
+            if np.abs(step).max() < 1e-13:  # quadratic convergence: 3-5 steps in practice
+                break
         s = np.sin(theta)
         with np.errstate(invalid="ignore", divide="ignore"):
             ux = np.where(rd > 1e-12, mx / rd, 0.0)

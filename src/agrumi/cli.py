@@ -9,7 +9,13 @@ from typing import Iterator, Optional
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 
 from . import __version__
@@ -128,6 +134,59 @@ def _print_tasks(r) -> None:
     out.print("Detection rates: " + ", ".join(f"{k} {v:.0%}" for k, v in r.detection_rates.items()))
 
 
+@app.command("calibrate-rig")
+def calibrate_rig(
+    session: Path = typer.Argument(..., help="Session folder (or its session.yaml)."),
+    refine: bool = typer.Option(False, "--refine", help="Then a bundle adjustment over tag and body-marker corners."),
+    frames: int = typer.Option(60, help="Frames per external camera to read the tags in."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Put the external cameras in one frame from the AprilTags under them (output/rig.json)."""
+    from .rig import run_calibrate_rig
+
+    r = _run(quiet, run_calibrate_rig, session, refine=refine, n_frames=frames)
+    if quiet:
+        return
+    table = Table(title="External camera rig (world = the tag under cam0)")
+    for col in ("camera", "position (m)", "tag views", "rejected", "inconsistency (mm / deg)", "tag reprojection (px)"):
+        table.add_column(col, justify="right")
+    for name, T in r.rig.items():
+        res = r.residuals[name]
+        inc = "-" if res["position_inconsistency_m_median"] is None else \
+            f"{res['position_inconsistency_m_median'] * 1e3:.1f} / {res['rotation_inconsistency_deg_median']:.2f}"
+        rms = "-" if res["tag_reprojection_px_rms"] is None else f"{res['tag_reprojection_px_rms']:.2f}"
+        table.add_row(name, " ".join(f"{v:+.3f}" for v in T[:3, 3]), str(res["tag_views"]),
+                      f"{res['rejected']['flipped']} flipped, {res['rejected']['ambiguous']} ambiguous", inc, rms)
+    out.print(table)
+    if r.refine:
+        out.print(f"Bundle adjustment: tag corners {r.refine['tag_reprojection_px_rms']:.2f} px RMS"
+                  + (f", body markers {r.refine['body_reprojection_px_rms']:.2f} px RMS at {r.refine['body_instants']} instants"
+                     if r.refine["body_reprojection_px_rms"] is not None else ", no shared body-marker views"))
+    out.print(f"Wrote {r.outputs[0]}")
+
+
+@app.command()
+def localize(
+    session: Path = typer.Argument(..., help="Session folder (or its session.yaml)."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """The on-board camera's pose in every external frame, from the body markers (output/marker_poses.csv)."""
+    from .localize import run_localize
+
+    r = _run(quiet, run_localize, session)
+    if quiet:
+        return
+    table = Table(title="Poses from the body markers")
+    for col in ("camera", "frames", "posed", "1 marker", "2 markers", "3+ markers", "ambiguous", "corner noise (px)"):
+        table.add_column(col, justify="right")
+    for name, rows in r.rows.items():
+        n = [x["n_markers"] for x in rows]
+        table.add_row(name, str(len(rows)), str(sum(k > 0 for k in n)), str(n.count(1)), str(n.count(2)), str(sum(k >= 3 for k in n)),
+                      str(sum(x["ambiguous"] for x in rows)), f"{r.sigma_px[name]:.2f}")
+    out.print(table)
+    out.print(f"Wrote {r.outputs[0]}")
+
+
 @app.command()
 def demo(
     out_dir: Path = typer.Argument(Path("agrumi-demo"), help="Folder for the demo session."),
@@ -155,4 +214,8 @@ def demo(
         _print_tasks(r.segments)
         if r.segment_errors:
             out.print("Against the ground truth: " + r.segment_errors)
+    if r.rig_errors:
+        out.print(f"Rig against the ground truth: {r.rig_errors}")
+    if r.localize_errors:
+        out.print(f"Localization against the ground truth: {r.localize_errors}")
     out.print("Stages run: " + ", ".join(r.stages))

@@ -326,3 +326,90 @@ def read_tag_detection_pkl(path: str | Path) -> list[dict]:
     if not isinstance(data, list) or (data and not {"frame_idx", "time", "tag_dict"} <= set(data[0])):
         raise FormatError(f"{path}: expected UMI's tag detection list of {{frame_idx, time, tag_dict}}")
     return data
+
+
+# -- rig.json --------------------------------------------------------------------------
+def write_rig_json(path: str | Path, cameras: dict[str, tuple[np.ndarray, float | None, dict]], **extra: Any) -> None:
+    """``{"cameras": {name: {"T_world_cam": 4x4, "clock_offset": s | null, "residual": {...}}}, ...extra}``,
+    with session time = camera time + clock_offset (null: not known yet)."""
+    write_json(path, {"cameras": {n: {"T_world_cam": np.asarray(T).tolist(), "clock_offset": off, "residual": res}
+                                  for n, (T, off, res) in cameras.items()}, **extra})
+
+
+def read_rig_json(path: str | Path) -> dict[str, tuple[np.ndarray, float | None]]:
+    """{camera: (T_world_cam (4,4), clock_offset or None)} of a rig.json (ours or the
+    simulator's ground truth)."""
+    path = Path(path)
+    data = read_json(path)
+    cams = data.get("cameras") if isinstance(data, dict) else None
+    if not isinstance(cams, dict) or not cams:
+        raise FormatError(f"{path}: field 'cameras' must be a non-empty mapping of camera name to pose")
+    out = {}
+    for name, c in cams.items():
+        T = np.asarray(c.get("T_world_cam") if isinstance(c, dict) else None, dtype=float) if isinstance(c, dict) else np.zeros(0)
+        if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
+            raise FormatError(f"{path}: cameras.{name}.T_world_cam must be a 4x4 rigid transform")
+        off = c.get("clock_offset")
+        if off is not None and not isinstance(off, (int, float)):
+            raise FormatError(f"{path}: cameras.{name}.clock_offset must be a number of seconds or null")
+        out[name] = (T, None if off is None else float(off))
+    return out
+
+
+# -- marker_poses.csv ------------------------------------------------------------------
+MARKER_POSE_COLUMNS = (["camera", "frame", "t", "x", "y", "z", "qx", "qy", "qz", "qw", "n_markers", "rms_px", "ambiguous"]
+                       + [f"cov_{r}{c}" for r in range(6) for c in range(6)])
+
+
+def write_marker_poses(path: str | Path, rows: dict[str, list[dict]]) -> None:
+    """One row per external frame: ``camera, frame, t`` (the camera's clock),
+    the on-board camera's pose in the world ``x y z qx qy qz qw``, the markers
+    used, the reprojection RMS (px), the ambiguity flag (0/1) and the 6x6
+    covariance of [x y z rx ry rz] (row-major; rotation in rad, world frame).
+    Frames without a pose have n_markers 0 and NaN elsewhere."""
+    import csv
+
+    from .geometry import pose_from_transform
+
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(MARKER_POSE_COLUMNS)
+        for cam, frames in rows.items():
+            for r in frames:
+                if r["T"] is None:
+                    w.writerow([cam, r["frame"], f"{r['t']:.6f}"] + ["nan"] * 7 + [0, "nan", 0] + ["nan"] * 36)
+                    continue
+                t, q = pose_from_transform(r["T"])
+                w.writerow([cam, r["frame"], f"{r['t']:.6f}"] + [f"{v:.9g}" for v in (*t, *q)]
+                           + [r["n_markers"], f"{r['rms_px']:.4g}", int(r["ambiguous"])] + [f"{v:.6g}" for v in np.asarray(r["cov"]).ravel()])
+
+
+def read_marker_poses(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
+    """{camera: {column: array}} of a marker_poses.csv, plus ``cov`` (N,6,6)."""
+    import csv
+
+    path = Path(path)
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.reader(fh))
+    except FileNotFoundError:
+        raise FormatError(f"{path}: file not found") from None
+    if not rows or rows[0] != MARKER_POSE_COLUMNS:
+        raise FormatError(f"{path}: line 1: expected the marker_poses header ({', '.join(MARKER_POSE_COLUMNS[:13])}, cov_00..cov_55)")
+    out: dict[str, list] = {}
+    for k, r in enumerate(rows[1:], start=2):
+        if len(r) != len(MARKER_POSE_COLUMNS):
+            raise FormatError(f"{path}: line {k}: {len(r)} fields, expected {len(MARKER_POSE_COLUMNS)}")
+        try:
+            out.setdefault(r[0], []).append([float(v) for v in r[1:]])
+        except ValueError:
+            raise FormatError(f"{path}: line {k}: non-numeric field") from None
+    res = {}
+    for cam, vals in out.items():
+        a = np.array(vals)
+        d = {name: a[:, i] for i, name in enumerate(MARKER_POSE_COLUMNS[1:13])}
+        d["frame"], d["n_markers"] = d["frame"].astype(int), d["n_markers"].astype(int)
+        d["ambiguous"] = d["ambiguous"].astype(bool)
+        d["cov"] = a[:, 12:].reshape(-1, 6, 6)
+        res[cam] = d
+    return res

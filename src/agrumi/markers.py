@@ -72,8 +72,11 @@ def apriltag_image(tag_id: int, cells_px: int = 16) -> np.ndarray:
     return cv2.aruco.generateImageMarker(d, tag_id, 8 * cells_px, borderBits=1)
 
 
-def apriltag_detector(nthreads: int = 1, quad_decimate: float = 1.0, refine_edges: bool = True):
-    """A pupil-apriltags detector for tag36h11."""
+def apriltag_detector(nthreads: int = 1, quad_decimate: float = 1.0, refine_edges: bool = False):
+    """A pupil-apriltags detector for tag36h11, at full resolution. Edge
+    refinement is off as in the AprilTag C library's reference detections
+    (../shared/data/markers/apriltag), which it then reproduces to 0.15 px; it
+    exists to recover from decimation, which we do not use."""
     from pupil_apriltags import Detector
 
     return Detector(families=APRILTAG_FAMILY, nthreads=nthreads, quad_decimate=quad_decimate, refine_edges=int(refine_edges))
@@ -100,10 +103,14 @@ def _virtual_view(bearings: np.ndarray) -> np.ndarray:
     # a degenerate input for OpenCV's IPPE_SQUARE (it returns NaN).
     z = z + 0.3 * (bearings[0] - z)
     z /= np.linalg.norm(z)
-    helper = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
+    # x = helper × z with helper = y (or x near the poles), y = z × x; written
+    # out, as np.cross costs more than the pose itself on four points
+    if abs(z[1]) < 0.9:
+        x = np.array([z[2], 0.0, -z[0]])
+    else:
+        x = np.array([0.0, -z[2], z[1]])
+    x /= np.sqrt(x @ x)
+    y = np.array([z[1] * x[2] - z[2] * x[1], z[2] * x[0] - z[0] * x[2], z[0] * x[1] - z[1] * x[0]])
     return np.stack([x, y, z])  # rows: virtual axes in camera coordinates
 
 
@@ -128,8 +135,9 @@ def planar_pose_candidates(bearings: np.ndarray, object_corners: np.ndarray) -> 
         R = Rv.T @ cv2.Rodrigues(rv)[0]
         t = Rv.T @ tv.ravel()
         pred = object_corners @ R.T + t
-        pred /= np.linalg.norm(pred, axis=1, keepdims=True)
-        err = float(np.sqrt(np.mean(np.arccos(np.clip(np.sum(pred * bearings, axis=1), -1, 1)) ** 2)))
+        pred /= np.sqrt(np.einsum("ij,ij->i", pred, pred))[:, None]
+        cos = np.minimum(np.maximum(np.einsum("ij,ij->i", pred, bearings), -1.0), 1.0)
+        err = float(np.sqrt(np.mean(np.arccos(cos) ** 2)))
         out.append((R, t, err))
     return sorted(out, key=lambda x: x[2])
 
@@ -154,7 +162,7 @@ def marker_pose(corners_px: np.ndarray, size_m: float, camera, ambiguity_ratio: 
     if len(cands) > 1:
         R2, _, err2 = cands[1]
         # ambiguous: the two solutions are different poses that fit about equally
-        apart_deg = np.degrees(np.arccos(np.clip((np.trace(R.T @ R2) - 1) / 2, -1, 1)))
+        apart_deg = np.degrees(np.arccos(min(max((np.trace(R.T @ R2) - 1) / 2, -1.0), 1.0)))
         ambiguous = bool(apart_deg > 5.0 and err2 < ambiguity_ratio * max(err, 1e-9))
     return {
         "rvec": cv2.Rodrigues(R)[0].ravel(),
@@ -168,19 +176,20 @@ def marker_pose(corners_px: np.ndarray, size_m: float, camera, ambiguity_ratio: 
 class TrackingDetector:
     """ArUco detection that is cheap when it can be and thorough when it must.
 
-    - Markers seen in the previous call are searched at full resolution in a
-      window around where they were (grown by ``margin`` of their size).
+    - Markers seen recently are searched at full resolution in a window around
+      where they should be now (their last corners moved on at their last image
+      velocity, grown by ``margin`` of their size).
     - Everything else is searched coarse-to-fine: on the image at ``1/coarse``
       resolution, then each candidate again at full resolution in a window, so
       the corners are the full-resolution sub-pixel ones.
-    - Every ``full_every`` calls (and on demand) the whole image is searched at
-      full resolution, so nothing small stays lost.
+    - Every ``full_every`` calls the whole image is searched at full
+      resolution, so nothing small stays lost for long.
 
     One instance per sequence of frames: it keeps state between calls.
     """
 
-    def __init__(self, dictionary, ids: set[int], coarse_width: int = 480, margin: float = 0.8, full_every: int = 30,
-                 memory: int = 90, coarse_every: int = 3):
+    def __init__(self, dictionary, ids: set[int], coarse_width: int = 320, margin: float = 0.4, full_every: int = 120,
+                 memory: int = 90, coarse_every: int = 3, coarse_min_perimeter: float = 0.1):
         self.fine = aruco_detector(dictionary)
         self.window_det = aruco_detector(dictionary)
         self.window_params = cv2.aruco.DetectorParameters()
@@ -188,9 +197,16 @@ class TrackingDetector:
         self.window_params.cornerRefinementMinAccuracy = 0.01
         self.window_params.adaptiveThreshWinSizeStep = 20  # two threshold passes, not three
         self.coarse_det = aruco_detector(dictionary, subpixel=False)
+        cp = self.coarse_det.getDetectorParameters()
+        cp.adaptiveThreshWinSizeStep = 20
+        # only markers big on the coarse image: a small one is far, and then the
+        # full search every ``full_every`` calls is soon enough
+        cp.minMarkerPerimeterRate = coarse_min_perimeter
+        self.coarse_det.setDetectorParameters(cp)
         self.ids, self.coarse_width, self.margin = set(ids), coarse_width, margin
         self.full_every, self.memory, self.coarse_every = full_every, memory, coarse_every
         self.last: dict[int, tuple[np.ndarray, int]] = {}  # id -> (corners, call it was last seen in)
+        self.motion: dict[int, np.ndarray] = {}  # id -> corner displacement over the last call
         self.calls = 0
 
     def _window(self, corners: np.ndarray, shape: tuple[int, int], grow: float) -> tuple[int, int, int, int]:
@@ -217,6 +233,11 @@ class TrackingDetector:
         else:
             out = self._tracked(gray)
         for k, v in out.items():
+            prev = self.last.get(k)
+            if prev is not None and prev[1] == self.calls - 1:
+                self.motion[k] = v - prev[0]
+            else:
+                self.motion.pop(k, None)
             self.last[k] = (v, self.calls)
         # a marker unseen for a while may be anywhere: stop looking where it was
         self.last = {k: v for k, v in self.last.items() if self.calls - v[1] <= self.memory}
@@ -224,9 +245,11 @@ class TrackingDetector:
 
     def _tracked(self, gray: np.ndarray) -> dict[int, np.ndarray]:
         out: dict[int, np.ndarray] = {}
-        for mid, (c, _) in self.last.items():
+        for mid, (c, seen) in self.last.items():
             if mid in out:
                 continue
+            if seen == self.calls - 1 and mid in self.motion:
+                c = c + self.motion[mid]  # constant image velocity: the window stays tight under fast motion
             perimeter = float(np.sum(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
             found = self._in_window(gray, self._window(c, gray.shape, self.margin), perimeter)
             out.update({k: v for k, v in found.items() if k in self.ids})

@@ -23,6 +23,8 @@ class DemoResult:
     stages: list[str] = field(default_factory=list)
     segments: object | None = None  # segment.SegmentResult
     segment_errors: str = ""
+    rig_errors: str = ""
+    localize_errors: str = ""
 
 
 def _is_agrumi_session(path: Path) -> bool:
@@ -60,4 +62,39 @@ def run_demo(
         result.segment_errors = f"{len(found)} of {len(tasks)} tasks found, boundaries within {max(d_start, d_end)} frames"
     else:
         result.segment_errors = f"{len(found)} tasks found, {len(tasks)} in the ground truth"
+    from .localize import run_localize
+    from .rig import run_calibrate_rig
+
+    rig = run_calibrate_rig(out, refine=True, progress=progress)
+    stages.append("calibrate-rig --refine")
+    loc = run_localize(out, progress=progress)
+    stages.append("localize")
+    if gt and gt.rig and gt.trajectory:
+        result.rig_errors, result.localize_errors = _trajectory_errors(session, rig.rig, loc)
     return result
+
+
+def _trajectory_errors(session, rig: dict, loc) -> tuple[str, str]:
+    import numpy as np
+
+    from .evaluation import interpolate_poses, pose_errors, rig_errors
+    from .formats import read_rig_json, read_tum
+
+    truth = read_rig_json(session.path(session.config.groundtruth.rig))
+    errs = rig_errors(rig, {n: T for n, (T, _) in truth.items()})
+    rig_txt = ", ".join(f"{n} {dp * 1e3:.1f} mm / {dr:.2f} deg" for n, (dp, dr) in errs.items() if n != "cam0")
+    t, xyz, q = read_tum(session.path(session.config.groundtruth.trajectory))
+    ep, er = [], []
+    for cam, rows in loc.rows.items():
+        ok = [r for r in rows if r["T"] is not None and r["n_markers"] >= 2]
+        if not ok:
+            continue
+        T = np.stack([r["T"] for r in ok])
+        p, R, inside = interpolate_poses(np.array([r["t"] for r in ok]) + truth[cam][1], t, xyz, q)
+        a, b, _ = pose_errors(T[:, :3, 3], T[:, :3, :3], p, R)
+        ep.append(a[inside])
+        er.append(b[inside])
+    if not ep:
+        return rig_txt, "no frame with two or more body markers"
+    ep, er = np.concatenate(ep), np.concatenate(er)
+    return rig_txt, f"median {np.median(ep) * 1e3:.1f} mm / {np.median(er):.2f} deg over {len(ep)} frames with >= 2 body markers"

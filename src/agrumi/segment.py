@@ -11,9 +11,6 @@ with ``clips``, one MP4 per task.
 
 from __future__ import annotations
 
-import os
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,8 +20,8 @@ import numpy as np
 from . import formats
 from .camera import canonical_to_pixels
 from .config import Session, load_session
+from .detection import Detections, MarkerJob, detect_markers
 from .errors import InputError
-from .markers import TrackingDetector, aruco_detector, detect_aruco, marker_pose
 from .progress import ProgressFn, no_progress
 from .video import VideoReader, VideoWriter
 
@@ -56,68 +53,16 @@ def mask_image(width: int, height: int, polygons: list) -> np.ndarray | None:
     return m
 
 
-@dataclass
-class Detections:
-    """Per frame: time (s) and UMI's tag_dict (with our extra keys)."""
-
-    times: np.ndarray
-    tag_dicts: list[dict]
-    width: int
-    height: int
-    fps: float
-
-
 def detect_video(session: Session, video: Path, ids: dict[int, float], label: str, progress: ProgressFn,
-                 fast: bool = True, threads: int | None = None) -> Detections:
-    """Detect and localise the markers ``ids`` ({id: size}) on every frame.
-
-    ``fast`` uses ``markers.TrackingDetector`` (windows around the last sightings,
-    coarse-to-fine search for lost markers); ``fast=False`` searches every whole
-    frame at full resolution, as UMI does. Frames alternate between ``threads``
-    worker threads (default: the cores), each with its own tracker state;
-    OpenCV releases the GIL, so they run in parallel with the decoder.
-    """
-    cfg = session.config
-    threads = threads or len(os.sched_getaffinity(0))
+                 fast: bool = True, workers: int | None = None) -> Detections:
+    """UMI's tag_dict for every frame of an on-board video: the markers ``ids``
+    ({id: size}) and their poses. ``fast`` tracks them (``markers.TrackingDetector``);
+    ``fast=False`` searches every whole frame at full resolution, as UMI does."""
     with VideoReader(video) as r:
         cam = session.onboard_camera(r.width, r.height)
-        mask = mask_image(r.width, r.height, cfg.onboard.mask_polygons)
-        if fast:
-            finders = [TrackingDetector(cfg.gripper.dictionary, set(ids)) for _ in range(threads)]
-        else:
-            full = [aruco_detector(cfg.gripper.dictionary) for _ in range(threads)]
-            finders = [lambda g, d=d: {k: v for k, v in detect_aruco(d, g).items() if k in ids} for d in full]
-
-        keep = None if mask is None else cv2.bitwise_not(mask)
-
-        def work(k: int, gray: np.ndarray) -> dict:
-            if keep is not None:
-                gray = cv2.bitwise_and(gray, keep)
-            tags = {}
-            for mid, corners in finders[k](gray).items():
-                pose = marker_pose(corners, ids[mid], cam)
-                if pose is not None:
-                    tags[mid] = pose
-            return tags
-
-        pools = [ThreadPoolExecutor(1) for _ in range(threads)]  # one per tracker: its frames stay in order
-        pending: deque = deque()
-        tag_dicts: list[dict] = []
-        n = r.n_frames or 0
-        try:
-            for i, frame in enumerate(r.frames(gray=True)):
-                pending.append(pools[i % threads].submit(work, i % threads, frame))
-                while len(pending) > 2 * threads:
-                    tag_dicts.append(pending.popleft().result())
-                    progress(label, len(tag_dicts), max(n, len(tag_dicts)))
-            while pending:
-                tag_dicts.append(pending.popleft().result())
-                progress(label, len(tag_dicts), max(n, len(tag_dicts)))
-        finally:
-            for p in pools:
-                p.shutdown(wait=True, cancel_futures=True)
-        fps, w, h = r.fps, r.width, r.height
-    return Detections(np.arange(len(tag_dicts)) / fps, tag_dicts, w, h, fps)
+        mask = mask_image(r.width, r.height, session.config.onboard.mask_polygons)
+    job = MarkerJob(Path(video), session.config.gripper.dictionary, frozenset(ids), cam, dict(ids), mask, {} if fast else None)
+    return detect_markers([job], label, progress, workers)[0]
 
 
 def raw_widths(d: Detections, session: Session) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 from typing import Iterator
@@ -64,6 +65,27 @@ class VideoWriter:
             self.abort()
 
 
+@dataclass(frozen=True)
+class FrameIndex:
+    """pts of every frame in presentation order, and the positions of keyframes."""
+
+    pts: np.ndarray
+    keyframes: np.ndarray
+
+    def chunks(self, n: int) -> list[tuple[int, int]]:
+        """Up to ``n`` ranges [start, stop) of about equal length that each start at
+        a keyframe, so each can be decoded on its own (in parallel)."""
+        total = len(self.pts)
+        if n <= 1 or len(self.keyframes) < 2 or len(np.unique(self.pts)) != total:
+            return [(0, total)]
+        starts = {0}
+        for j in range(1, n):
+            k = self.keyframes[np.argmin(np.abs(self.keyframes - j * total / n))]
+            starts.add(int(k))
+        s = sorted(starts)
+        return list(zip(s, s[1:] + [total]))
+
+
 class VideoReader:
     """Sequential reader: ``fps``, ``width``, ``height``, ``n_frames`` and frames."""
 
@@ -83,21 +105,58 @@ class VideoReader:
         self.height = self._stream.codec_context.height
         self.n_frames = self._stream.frames
 
-    def frames(self, gray: bool = False) -> Iterator[np.ndarray]:
-        """Frames in decode order: RGB (H, W, 3), or with ``gray`` the luma plane
-        (H, W), which is what marker detection needs and costs no conversion."""
-        self._stream.thread_type = "AUTO"  # let FFmpeg decode on every core
+    def frames(self, gray: bool = False, threads: int = 0) -> Iterator[np.ndarray]:
+        """Frames in presentation order: RGB (H, W, 3), or with ``gray`` the luma
+        plane (H, W), which is what marker detection needs and costs no conversion.
+        ``threads`` = 0 lets FFmpeg decode on every core."""
+        for _, frame in self._decode(gray, threads):
+            yield frame
+
+    def _decode(self, gray: bool, threads: int) -> Iterator[tuple[int | None, np.ndarray]]:
+        if threads == 1:
+            self._stream.thread_type = "NONE"
+        else:
+            self._stream.thread_type = "AUTO"
+            self._stream.thread_count = threads
         try:
             for frame in self._container.decode(self._stream):
                 if gray and frame.format.name in ("yuv420p", "yuvj420p", "yuv422p", "yuv444p", "nv12"):
                     y = frame.planes[0]
-                    yield np.frombuffer(y, np.uint8).reshape(y.height, y.line_size)[:, : y.width]
+                    img = np.frombuffer(y, np.uint8).reshape(y.height, y.line_size)[:, : y.width]
                 elif gray:
-                    yield frame.to_ndarray(format="gray")
+                    img = frame.to_ndarray(format="gray")
                 else:
-                    yield frame.to_ndarray(format="rgb24")
+                    img = frame.to_ndarray(format="rgb24")
+                yield frame.pts, img
         except av.FFmpegError as e:
             raise FormatError(f"{self.path}: decoding failed ({e})") from None
+
+    def frame_range(self, start: int, stop: int, index: "FrameIndex", gray: bool = False, threads: int = 0) -> Iterator[np.ndarray]:
+        """Frames ``start`` to ``stop - 1`` (presentation order), decoding from the
+        keyframe at or before ``start``: ``start`` must be one of ``index.keyframes``."""
+        first, end = index.pts[start], index.pts[stop] if stop < len(index.pts) else None
+        if start > 0:
+            self._container.seek(int(first), stream=self._stream, backward=True, any_frame=False)
+        for pts, img in self._decode(gray, threads):
+            if pts is None or pts < first:
+                continue  # leading frames of an open GOP belong to the range before
+            if end is not None and pts >= end:
+                return
+            yield img
+
+    def index(self) -> "FrameIndex":
+        """Every frame's pts and which frames are keyframes, from the packets alone
+        (no decoding)."""
+        pts, keys = [], []
+        for packet in self._container.demux(self._stream):
+            if packet.pts is not None:
+                pts.append(packet.pts)
+                keys.append(packet.is_keyframe)
+        self._container.seek(0)
+        order = np.argsort(pts, kind="stable")
+        p = np.asarray(pts, np.int64)[order]
+        k = np.flatnonzero(np.asarray(keys, bool)[order])
+        return FrameIndex(p, k)
 
     def close(self) -> None:
         self._container.close()

@@ -187,8 +187,11 @@ class ExternalRenderer:
         if x0 >= x1 or y0 >= y1:
             return
         th, tw = q.texture.shape[:2]
+        # Pixel centres are at integer coordinates (OpenCV's convention) in the
+        # texture and the image alike: the texture's outer edge, at -0.5, lands
+        # exactly on the projected corner.
         src = np.array([[0, 0], [tw, 0], [tw, th], [0, th]], np.float32) - 0.5
-        Hm = cv2.getPerspectiveTransform(src, (uv - [x0, y0]).astype(np.float32) - 0.5)
+        Hm = cv2.getPerspectiveTransform(src, (uv - [x0, y0]).astype(np.float32))
         roi = img[y0:y1, x0:x1]
         shade = 0.55 + 0.45 * max(0.0, float(np.dot(q.normal, [0.35, -0.45, 0.82])))
         tex = cv2.multiply(q.texture, (shade, shade, shade, 0))

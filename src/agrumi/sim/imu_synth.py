@@ -8,7 +8,14 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..config import ImuNoise
-from ..imu import GRAVITY_M_S2, ImuData, ImuStream, noise_std_discrete, random_walk, specific_force
+from ..imu import (
+    GRAVITY_M_S2,
+    ImuData,
+    ImuStream,
+    noise_std_discrete,
+    random_walk,
+    specific_force,
+)
 from .motion import Motion
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-
 #: external camera placements the simulator knows (scene.RIG_LAYOUT)
 MAX_EXTERNAL = 4
 

@@ -14,7 +14,6 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from .. import __version__, formats
@@ -23,12 +22,19 @@ from ..config import ImuNoise, Transform, validate_config
 from ..errors import InputError
 from ..geometry import invert
 from ..imu import GRAVITY_M_S2, UMI_GOPRO_T_IMU_CAM
+from ..parallel import fork_context
 from ..progress import ProgressFn, no_progress
 from ..video import VideoWriter
 from . import scene as sc
 from .external import ExternalRenderer
 from .imu_synth import synthesize_imu
-from .motion import LEAVE_DISTANCE, MAX_FRUIT_SIZE, Motion, calibration_motion, generate_motion
+from .motion import (
+    LEAVE_DISTANCE,
+    MAX_FRUIT_SIZE,
+    Motion,
+    calibration_motion,
+    generate_motion,
+)
 from .onboard import OnboardRenderer
 from .presets import Preset, get_preset
 
@@ -62,7 +68,7 @@ def _render_videos(jobs: list[VideoJob], progress: ProgressFn, workers: int) -> 
     writers = {j.name: VideoWriter(j.path, j.renderer.cam.width, j.renderer.cam.height, j.fps, j.crf, j.preset) for j in jobs}
     done = {j.name: 0 for j in jobs}
     total = {j.name: j.n_frames for j in jobs}
-    pool = mp.get_context("fork").Pool(workers) if workers > 1 else None
+    pool = mp.get_context("fork").Pool(workers) if workers > 1 else None  # simulate() holds fork_context
     try:
         frames = pool.imap(_render_one, tasks, chunksize=4) if pool else map(_render_one, tasks)
         for (name, _), frame in zip(tasks, frames):
@@ -158,12 +164,9 @@ def simulate(
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    # One OpenCV thread while we fork workers: the workers fill the cores, and
-    # a forked child must not inherit a thread pool whose threads it lacks.
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
     try:
-        result = _write_session(tmp, p, seed, workers, progress)
+        with fork_context():  # for the whole run, as the forked workers come and go
+            result = _write_session(tmp, p, seed, workers, progress)
         if out.exists():
             trash = out.parent / f".{out.name}.old-{os.getpid()}"
             out.rename(trash)
@@ -174,8 +177,6 @@ def simulate(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    finally:
-        cv2.setNumThreads(threads)
     return SimulationResult(out, result.duration_s, result.n_tasks, result.onboard_frames, result.external_frames)
 
 

@@ -1,0 +1,134 @@
+"""Marker detection over whole videos, on every core.
+
+Each video is cut at keyframes into ranges; spawned worker processes each decode a
+range on one thread and track markers through it (``markers.TrackingDetector``)
+or search every whole frame (``tracker=None``, UMI's way). Separate processes,
+not threads: the decoder and the per-marker Python work then never wait on
+each other or on the GIL. With a camera and marker sizes, workers also compute
+each marker's pose (``markers.marker_pose``), so per frame the result is UMI's
+``tag_dict``; without, it is ``{id: {"corners": (4,2)}}``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from concurrent.futures import ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .markers import TrackingDetector, aruco_detector, detect_aruco, marker_pose
+from .progress import ProgressFn, no_progress
+from .video import FrameIndex, VideoReader
+
+
+@dataclass(frozen=True)
+class MarkerJob:
+    """One video to detect markers in (picklable: it goes to the workers)."""
+
+    video: Path
+    dictionary: str
+    ids: frozenset[int]
+    camera: object | None = None  # with ``sizes``: poses too
+    sizes: dict[int, float] | None = None
+    mask: np.ndarray | None = None  # uint8, 255 = ignore
+    tracker: dict | None = field(default_factory=dict)  # TrackingDetector options; None = full search
+
+
+@dataclass
+class Detections:
+    """Per frame of one video: its time on the video's clock (s) and its tag_dict."""
+
+    times: np.ndarray
+    tag_dicts: list[dict]
+    width: int
+    height: int
+    fps: float
+
+
+def detect_markers(jobs: list[MarkerJob], label: str = "detect", progress: ProgressFn = no_progress,
+                   workers: int | None = None) -> list[Detections]:
+    """Detections for every frame of every job's video, in the jobs' order."""
+    workers = workers or len(os.sched_getaffinity(0))
+    metas, units = [], []
+    for k, job in enumerate(jobs):
+        with VideoReader(job.video) as r:
+            metas.append((r.index(), r.fps, r.width, r.height))
+    total = sum(len(m[0].pts) for m in metas)
+    for k, (index, *_rest) in enumerate(metas):
+        # ranges in proportion to the video's length, so the workers finish together
+        n_chunks = max(1, round(workers * len(index.pts) / max(total, 1)))
+        units += [(k, a, b) for a, b in index.chunks(n_chunks)]
+    if len(units) == 1 or workers == 1:
+        results, done = [], 0
+        for k, a, b in units:
+            base = done
+            results.append(_detect_range(jobs[k], metas[k][0], a, b, lambda i, base=base: progress(label, base + i, total)))
+            done += b - a
+    else:
+        # Spawned, not forked: by now the process has run FFmpeg, OpenCV and
+        # AprilTag threads, and a fork of a threaded process can deadlock or
+        # abort. The cost is the workers' imports (~0.6 s) and that a script
+        # calling this needs the usual ``if __name__ == "__main__":`` guard.
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(min(workers, len(units)), mp_context=ctx, initializer=_init_worker,
+                                 initargs=(counts := ctx.Array("i", len(units), lock=False),)) as pool:
+            futures = [pool.submit(_detect_unit, jobs[k], metas[k][0], u, a, b) for u, (k, a, b) in enumerate(units)]
+            while not all(f.done() for f in futures):
+                progress(label, sum(counts), total)
+                wait(futures, timeout=0.25)
+            results = [f.result() for f in futures]
+    progress(label, total, total)
+    out = []
+    for k, (index, fps, w, h) in enumerate(metas):
+        tag_dicts = [t for (j, _, _), r in zip(units, results) if j == k for t in r]
+        out.append(Detections(np.arange(len(tag_dicts)) / fps, tag_dicts, w, h, fps))
+    return out
+
+
+_COUNTS = None  # per-unit count of frames done, shared with the parent
+
+
+def _init_worker(counts) -> None:
+    global _COUNTS
+    _COUNTS = counts
+    cv2.setNumThreads(1)  # one core per worker
+
+
+def _detect_unit(job: MarkerJob, index: FrameIndex, u: int, start: int, stop: int) -> list[dict]:
+    def report(i: int) -> None:
+        _COUNTS[u] = i
+
+    return _detect_range(job, index, start, stop, report)
+
+
+def _detect_range(job: MarkerJob, index: FrameIndex, start: int, stop: int, report) -> list[dict]:
+    if job.tracker is not None:
+        finder = TrackingDetector(job.dictionary, set(job.ids), **job.tracker)
+    else:
+        full = aruco_detector(job.dictionary)
+        finder = lambda g: {k: v for k, v in detect_aruco(full, g).items() if k in job.ids}  # noqa: E731
+    keep = None if job.mask is None else cv2.bitwise_not(job.mask)
+    out: list[dict] = []
+    whole = start == 0 and stop == len(index.pts)
+    with VideoReader(job.video) as r:
+        # one decoder thread per worker when the video is split: the workers fill the cores
+        for gray in r.frame_range(start, stop, index, gray=True, threads=0 if whole else 1):
+            if keep is not None:
+                gray = cv2.bitwise_and(gray, keep)
+            tags = {}
+            for mid, corners in finder(gray).items():
+                if job.sizes is None:
+                    tags[mid] = {"corners": corners}
+                else:
+                    pose = marker_pose(corners, job.sizes[mid], job.camera)
+                    if pose is not None:
+                        tags[mid] = pose
+            out.append(tags)
+            if len(out) % 10 == 0:
+                report(len(out))
+    report(len(out))
+    return out

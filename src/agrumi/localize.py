@@ -1,0 +1,268 @@
+"""``localize``: the on-board camera's pose in the world from the gripper's body markers.
+
+In each external frame, every body marker the camera sees (cube faces and
+lateral pieces together) enters one PnP over the layout in session.yaml
+(``T_cam_marker``: each marker in the on-board camera frame), so the result is
+directly T_extcam_oncam; the rig (``output/rig.json``) puts it in the world.
+
+- One marker: IPPE's two solutions, the flipped one (the marker facing away)
+  rejected; the frame is flagged ambiguous if the other fits nearly as well.
+- Several markers: SQPnP (no planarity needed), then Levenberg-Marquardt.
+- Covariance: sigma^2 (J^T J)^-1 of the pixel reprojection at the solution,
+  with sigma the session's pooled corner noise (RMS over all multi-marker
+  frames of that camera, dof-corrected). It is the 6x6 covariance of
+  [position (m), rotation (rad)] of the on-board camera, both perturbations
+  in the world frame; along the camera's line of sight it is much larger.
+
+The math takes and returns arrays; ``run_localize`` does the I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import formats
+from .config import Session, load_session
+from .detection import MarkerJob, detect_markers
+from .errors import InputError
+from .geometry import invert, transform_from_rt
+from .markers import aruco_object_corners, planar_pose_candidates
+from .progress import ProgressFn, no_progress
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The body markers: corners (4,3) of each in the on-board camera frame."""
+
+    corners: dict[int, np.ndarray]
+    T_oc_marker: dict[int, np.ndarray]
+    sizes: dict[int, float]
+
+    @classmethod
+    def from_config(cls, gripper) -> Layout:
+        T = {m.id: m.T_cam_marker.as_matrix() for m in gripper.body_markers}
+        sizes = {m.id: m.size_m for m in gripper.body_markers}
+        corners = {i: aruco_object_corners(sizes[i]) @ T[i][:3, :3].T + T[i][:3, 3] for i in T}
+        return cls(corners, T, sizes)
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    T_cam_oc: np.ndarray  # the on-board camera in the external camera's frame
+    n_markers: int
+    rms_px: float
+    ssr_px2: float  # sum of squared pixel residuals
+    n_points: int
+    J: np.ndarray  # (2 n_points, 6) d pixels / d [position, rotation] in the external camera frame
+    ambiguous: bool
+
+
+def _faces_camera(T_cam_oc: np.ndarray, layout: Layout, ids) -> bool:
+    """Every marker used faces the camera (ArUco z points out of the marker)."""
+    for i in ids:
+        T = T_cam_oc @ layout.T_oc_marker[i]
+        if T[:3, 2] @ T[:3, 3] >= 0:
+            return False
+    return True
+
+
+def _jacobian(camera, T: np.ndarray, X: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """d pixels / d [dp, dtheta] with T -> (R Exp(dtheta) on the left, t + dp)."""
+    R, t = T[:3, :3], T[:3, 3]
+    base, _ = camera.project(X @ R.T + t)
+    J = np.empty((base.size, 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        Rk = Rotation.from_rotvec(d[3:]).as_matrix() @ R
+        px, _ = camera.project(X @ Rk.T + t + d[:3])
+        J[:, k] = (px - base).ravel() / eps
+    return J
+
+
+def multi_marker_pose(corners_px: dict[int, np.ndarray], layout: Layout, camera, ambiguity_ratio: float = 2.0) -> PoseEstimate | None:
+    """T_cam_oc from every body marker seen in one frame, or None if no solution
+    has every marker facing the camera."""
+    ids = sorted(i for i in corners_px if i in layout.corners)
+    if not ids:
+        return None
+    X = np.concatenate([layout.corners[i] for i in ids])
+    uv = np.concatenate([np.asarray(corners_px[i], float) for i in ids])
+    rays = camera.unproject(uv)
+    xy = (rays[:, :2] / rays[:, 2:3]).reshape(-1, 1, 2)
+    cands: list[np.ndarray] = []
+    ambiguous = False
+    if len(ids) == 1:
+        i = ids[0]
+        sols = planar_pose_candidates(rays, aruco_object_corners(layout.sizes[i]))
+        good = [(transform_from_rt(R, t) @ invert(layout.T_oc_marker[i]), e) for R, t, e in sols]
+        good = [(T, e) for T, e in good if _faces_camera(T, layout, ids)]
+        if len(good) > 1 and good[1][1] < ambiguity_ratio * max(good[0][1], 1e-9):
+            ambiguous = True
+        cands = [T for T, _ in good[:1]]
+    else:
+        ok, rv, tv = cv2.solvePnP(X, xy, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
+        if ok:
+            rv, tv = cv2.solvePnPRefineLM(X, xy, np.eye(3), None, rv, tv)
+            T = transform_from_rt(cv2.Rodrigues(rv)[0], tv.ravel())
+            if _faces_camera(T, layout, ids):
+                cands = [T]
+    if not cands:
+        return None
+    T = cands[0]
+    px, _ = camera.project(X @ T[:3, :3].T + T[:3, 3])
+    r2 = np.sum((px - uv) ** 2, axis=1)
+    return PoseEstimate(T, len(ids), float(np.sqrt(r2.mean())), float(r2.sum()), len(uv), _jacobian(camera, T, X), ambiguous)
+
+
+def pooled_sigma_px(estimates: list[PoseEstimate], floor: float = 0.05) -> float:
+    """Corner noise from the residuals of all multi-marker frames (each has
+    2N - 6 degrees of freedom left)."""
+    ssr = sum(e.ssr_px2 for e in estimates if e.n_markers >= 2)
+    dof = sum(2 * e.n_points - 6 for e in estimates if e.n_markers >= 2)
+    return max(float(np.sqrt(ssr / dof)) if dof > 0 else 0.5, floor)
+
+
+def world_pose(e: PoseEstimate, T_world_cam: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """T_world_oc and its 6x6 covariance of [position, rotation] in the world frame."""
+    info = e.J.T @ e.J
+    cov_cam = sigma_px**2 * np.linalg.pinv(info)
+    B = np.zeros((6, 6))
+    B[:3, :3] = B[3:, 3:] = T_world_cam[:3, :3]
+    # The external camera's rotation carries both perturbations into the world
+    # (position: t_w = R t_c + ..., rotation: R_w = R_wc Exp(d) R_c = Exp(R_wc d) R_wc R_c).
+    return T_world_cam @ e.T_cam_oc, B @ cov_cam @ B.T
+
+
+# -- the stage -------------------------------------------------------------------------
+@dataclass
+class LocalizeResult:
+    rows: dict[str, list[dict]]  # per camera, one dict per frame
+    sigma_px: dict[str, float]
+    outputs: list[Path] = field(default_factory=list)
+
+
+def body_marker_jobs(session: Session, tracker: bool = True) -> dict[str, MarkerJob]:
+    cfg = session.config
+    ids = frozenset(m.id for m in cfg.gripper.body_markers)
+    # The body markers are small in the external views (20-40 px): the coarse
+    # search needs a 640-px-wide copy and OpenCV's default minimum size.
+    opts = {"coarse_width": 640, "coarse_min_perimeter": 0.03, "coarse_every": 2, "full_every": 60} if tracker else None
+    return {n: MarkerJob(session.path(c.video), cfg.gripper.dictionary, ids, tracker=opts) for n, c in cfg.external_cameras.items()}
+
+
+def localize_frames(session: Session, rig: dict[str, np.ndarray], progress: ProgressFn = no_progress,
+                    tracker: bool = True, workers: int | None = None) -> LocalizeResult:
+    cfg = session.config
+    if not cfg.gripper.body_markers:
+        raise InputError(f"{session.root / 'session.yaml'}: gripper.body_markers is empty: nothing for the external cameras to localize")
+    layout = Layout.from_config(cfg.gripper)
+    jobs = body_marker_jobs(session, tracker)
+    names = list(jobs)
+    dets = detect_markers([jobs[n] for n in names], "localize: detect", progress, workers)
+    rows, sigmas = {}, {}
+    for name, d in zip(names, dets):
+        cam = session.external_camera(name)
+        ests = [multi_marker_pose({k: v["corners"] for k, v in t.items()}, layout, cam) for t in d.tag_dicts]
+        sigma = sigmas[name] = pooled_sigma_px([e for e in ests if e is not None])
+        out = []
+        for i, (t, e) in enumerate(zip(d.times, ests)):
+            if e is None:
+                out.append({"frame": i, "t": float(t), "T": None, "cov": None, "n_markers": 0, "rms_px": np.nan, "ambiguous": False})
+                continue
+            T, cov = world_pose(e, rig[name], sigma)
+            out.append({"frame": i, "t": float(t), "T": T, "cov": cov, "n_markers": e.n_markers, "rms_px": e.rms_px,
+                        "ambiguous": e.ambiguous, "corners": {k: v["corners"] for k, v in d.tag_dicts[i].items()}})
+        rows[name] = out
+    return LocalizeResult(rows, sigmas)
+
+
+def run_localize(session_path: str | Path, progress: ProgressFn = no_progress, rig_path: str | Path | None = None) -> LocalizeResult:
+    """Localize every external frame and write ``output/marker_poses.csv``."""
+    session = load_session(session_path)
+    path = Path(rig_path) if rig_path else session.output / "rig.json"
+    if not path.is_file():
+        raise InputError(f"{path}: no rig calibration (run 'agrumi calibrate-rig {session.root}' first)")
+    rig = {n: T for n, (T, _) in formats.read_rig_json(path).items()}
+    missing = sorted(set(session.config.external_cameras) - set(rig))
+    if missing:
+        raise InputError(f"{path}: cameras: no pose for {', '.join(missing)} (run 'agrumi calibrate-rig' again)")
+    result = localize_frames(session, rig, progress)
+    out = session.output / "marker_poses.csv"
+    formats.write_marker_poses(out, result.rows)
+    result.outputs.append(out)
+    return result
+
+
+def shared_body_views(session: Session, rig: dict[str, np.ndarray], progress: ProgressFn = no_progress,
+                      max_motion_m: float = 1e-3, max_views: int = 400) -> list:
+    """Body-marker views for the bundle adjustment: instants where two or more
+    cameras saw >= 2 markers while the gripper was so still that their frames,
+    taken up to half a frame apart, see the same pose.
+
+    The external cameras' clocks differ: their offset is found first, as the
+    shift that best overlays their trajectories (each localized with the
+    Nelder-Mead rig)."""
+    from .rig import BodyView
+
+    res = localize_frames(session, rig, progress)
+    layout = Layout.from_config(session.config.gripper)
+    names = sorted(res.rows)
+    tracks = {}
+    for n in names:
+        ok = [r for r in res.rows[n] if r["T"] is not None and r["n_markers"] >= 2]
+        tracks[n] = (np.array([r["t"] for r in ok]), np.array([r["T"][:3, 3] for r in ok]), ok)
+    views, instant = [], 0
+    ref = names[0]
+    t0, p0, rows0 = tracks[ref]
+    if len(t0) < 10:
+        return []
+    speed0 = np.linalg.norm(np.gradient(p0, t0, axis=0), axis=1)
+    for other in names[1:]:
+        t1, p1, rows1 = tracks[other]
+        if len(t1) < 10:
+            continue
+        off = relative_clock_offset(t0, p0, t1, p1)
+        if off is None:
+            continue
+        # pairs of frames within half a frame of each other, the gripper still
+        j = np.clip(np.searchsorted(t1 + off, t0), 1, len(t1) - 1)
+        j = np.where(np.abs(t1[j - 1] + off - t0) < np.abs(t1[j] + off - t0), j - 1, j)
+        # the gripper moves less than max_motion_m between the two frames,
+        # allowing 10 ms for the error of the offset itself
+        dt = np.abs(t1[j] + off - t0) + 0.01
+        still = speed0 * dt < max_motion_m
+        for a in np.flatnonzero(still)[:: max(1, int(still.sum() // max_views) + 1)]:
+            b = j[a]
+            for cam, row in ((ref, rows0[a]), (other, rows1[b])):
+                ids = sorted(k for k in row["corners"] if k in layout.corners)
+                views.append(BodyView(cam, instant, np.concatenate([row["corners"][k] for k in ids]),
+                                      np.concatenate([layout.corners[k] for k in ids]), rows0[a]["T"]))
+            instant += 1
+    return views
+
+
+def relative_clock_offset(t0: np.ndarray, p0: np.ndarray, t1: np.ndarray, p1: np.ndarray, span_s: float = 2.0) -> float | None:
+    """Offset o such that camera 1 at time t sees what camera 0 sees at t + o:
+    the shift minimising the median distance between the two trajectories,
+    searched over +-``span_s`` at 1 ms."""
+    best, best_off = np.inf, None
+    for coarse in (np.arange(-span_s, span_s, 0.01), None):
+        grid = coarse if coarse is not None else best_off + np.arange(-0.015, 0.015, 0.001)
+        for o in grid:
+            ts = t1 + o
+            m = (ts > t0[0]) & (ts < t0[-1])
+            if m.sum() < 10:
+                continue
+            q = np.stack([np.interp(ts[m], t0, p0[:, k]) for k in range(3)], axis=1)
+            d = float(np.median(np.linalg.norm(q - p1[m], axis=1)))
+            if d < best:
+                best, best_off = d, float(o)
+        if best_off is None:
+            return None
+    return best_off
