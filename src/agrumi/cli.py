@@ -148,15 +148,15 @@ def calibrate_rig(
     if quiet:
         return
     table = Table(title="External camera rig (world = the tag under cam0)")
-    for col in ("camera", "position (m)", "tag views", "rejected", "inconsistency (mm / deg)", "tag reprojection (px)"):
+    for col in ("camera", "position (m)", "tag views", "position only", "flipped", "inconsistency (mm / deg)", "tag reprojection (px)"):
         table.add_column(col, justify="right")
     for name, T in r.rig.items():
         res = r.residuals[name]
-        inc = "-" if res["position_inconsistency_m_median"] is None else \
-            f"{res['position_inconsistency_m_median'] * 1e3:.1f} / {res['rotation_inconsistency_deg_median']:.2f}"
+        pos, rot = res["position_inconsistency_m_median"], res["rotation_inconsistency_deg_median"]
+        inc = f"{'-' if pos is None else f'{pos * 1e3:.1f}'} / {'-' if rot is None else f'{rot:.2f}'}"
         rms = "-" if res["tag_reprojection_px_rms"] is None else f"{res['tag_reprojection_px_rms']:.2f}"
         table.add_row(name, " ".join(f"{v:+.3f}" for v in T[:3, 3]), str(res["tag_views"]),
-                      f"{res['rejected']['flipped']} flipped, {res['rejected']['ambiguous']} ambiguous", inc, rms)
+                      str(res["position_only_views"]), str(res["rejected"]["flipped"]), inc, rms)
     out.print(table)
     if r.refine:
         out.print(f"Bundle adjustment: tag corners {r.refine['tag_reprojection_px_rms']:.2f} px RMS"
