@@ -69,9 +69,10 @@ def rig_run(quick_session):
 
 def test_rig_matches_the_ground_truth(rig_run):
     """Nelder-Mead puts cam1 within 1 cm and 0.5 deg of the truth (measured
-    9.5 mm, 0.41 deg on this 800x450 session). The bundle adjustment halves
-    both (measured 4.7 mm, 0.23 deg); the issue's 3 mm / 0.2 deg is not reached
-    at this resolution (see docs/benchmarks.md for the paper preset)."""
+    9.5 mm, 0.41 deg on this 800x450 session, whose 5-px tag cells leave every
+    view of tag0 ambiguous). The bundle adjustment over tag and body-marker
+    corners halves both (measured 4.3 mm, 0.22 deg); the issue's 3 mm / 0.2 deg
+    is met on the paper preset (docs/benchmarks.md), not at this resolution."""
     nm = rig_errors(rig_run["nm"], rig_run["truth"])
     ba = rig_errors(rig_run["refined"].rig, rig_run["truth"])
     assert max(nm["cam0"]) < 1e-9  # cam0 is its mount: the world is its tag
@@ -91,7 +92,7 @@ def test_rig_json_holds_poses_and_residuals(rig_run, quick_session):
         assert r["tag_views"] >= 30 and r["frames_checked"] == 60
         assert r["tag_reprojection_px_rms"] < 1.5
     assert data["method"] == "nelder-mead + bundle adjustment"
-    assert data["refine"]["body_instants"] > 0  # the gripper's markers entered the adjustment
+    assert data["refine"]["body_instants"] >= 10  # the gripper's markers entered the adjustment (measured 22)
 
 
 def _localized(quick_session):
@@ -125,25 +126,62 @@ def test_marker_poses_csv_covers_every_frame(rig_run, quick_session):
 
 
 def test_localize_accuracy_with_two_or_more_markers(rig_run, quick_session):
-    """With at least two markers in view the median error is about a
-    centimetre and a degree on this 800x450 session (the issue's 5 mm / 0.5 deg
-    is not met: docs/benchmarks.md); one marker alone is clearly worse, the
-    reason to carry several."""
+    """With at least two markers in view the median error is within 5 mm
+    (measured 2.6 mm) and about half a degree (measured 0.59 deg; the issue's
+    0.5 deg is met on the paper preset, docs/benchmarks.md); one marker alone
+    is several times worse, the reason to carry several."""
     _, loc = _localized(quick_session)
     ep = np.concatenate([v["ep"][v["n"] >= 2] for v in loc.values()])
     er = np.concatenate([v["er"][v["n"] >= 2] for v in loc.values()])
     one = np.concatenate([v["ep"][v["n"] == 1] for v in loc.values()])
     assert len(ep) > 200
-    assert np.median(ep) <= 0.016 and np.median(er) <= 1.8, (np.median(ep), np.median(er))
-    assert np.median(one) > 1.5 * np.median(ep)
+    assert np.median(ep) <= 0.005 and np.median(er) <= 0.7, (np.median(ep), np.median(er))
+    assert np.median(one) > 3 * np.median(ep)
+
+
+def test_edge_fitted_corners_remove_the_inward_bias(quick_session):
+    """On the external views, OpenCV's SUBPIX corners of the small body markers
+    sit inwards of the true ones (the marker looks smaller, so farther away);
+    the edge-fitted corners do not, and are closer overall."""
+    from agrumi.localize import Layout
+    from agrumi.markers import aruco_detector, detect_aruco, refine_corners_by_edges
+    from agrumi.video import VideoReader
+
+    s = load_session(quick_session)
+    gt = read_rig_json(quick_session / "groundtruth/rig.json")
+    t, xyz, q = read_tum(quick_session / "groundtruth/trajectory.tum")
+    lay, cam = Layout.from_config(s.config.gripper), s.external_camera("cam0")
+    det = aruco_detector(s.config.gripper.dictionary)
+    radial = {"subpix": [], "edges": []}
+    err = {"subpix": [], "edges": []}
+    with VideoReader(s.path(s.config.external_cameras["cam0"].video)) as r:
+        for i, gray in enumerate(r.frames(gray=True)):
+            if i % 3:
+                continue
+            p, R, inside = interpolate_poses(np.array([i / r.fps + gt["cam0"][1]]), t, xyz, q)
+            if not inside[0]:
+                continue
+            T = np.linalg.inv(gt["cam0"][0]) @ np.block([[R[0], p[0][:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
+            for mid, c in detect_aruco(det, gray).items():
+                if mid not in lay.corners:
+                    continue
+                true, _ = cam.project(lay.corners[mid] @ T[:3, :3].T + T[:3, 3])
+                out = (true - true.mean(0)) / np.linalg.norm(true - true.mean(0), axis=1, keepdims=True)
+                for name, cc in (("subpix", c), ("edges", refine_corners_by_edges(gray, c))):
+                    radial[name] += list(np.sum((cc - true) * out, axis=1))
+                    err[name] += list(np.linalg.norm(cc - true, axis=1))
+    assert len(err["edges"]) > 400
+    assert np.median(radial["subpix"]) < -0.15, np.median(radial["subpix"])
+    assert abs(np.median(radial["edges"])) < 0.08, np.median(radial["edges"])
+    assert np.median(err["edges"]) < 0.7 * np.median(err["subpix"]), (np.median(err["edges"]), np.median(err["subpix"]))
 
 
 def test_covariance_is_consistent_and_depth_is_the_weak_axis(quick_session):
     """With the true rig (so that only the PnP is judged), the average NEES of
-    the multi-marker poses is of the order of its 6 degrees of freedom
-    (measured 8.4: the covariance is about 20 % optimistic in standard
-    deviation, so it misses the 95 % chi-square bounds, 5.7-6.3), and the
-    covariance is largest along the camera's line of sight."""
+    the multi-marker poses is of the order of its 6 degrees of freedom but
+    below it (measured 3.8: the covariance is about 25 % conservative in
+    standard deviation, so it misses the 95 % chi-square bounds, 5.7-6.3), and
+    the covariance is largest along the camera's line of sight."""
     from agrumi.localize import localize_frames
 
     s = load_session(quick_session)
@@ -165,7 +203,7 @@ def test_covariance_is_consistent_and_depth_is_the_weak_axis(quick_session):
         ratios.append(along / (np.trace(cov[:, :3, :3], axis1=1, axis2=2) - along) * 2)
     e = np.concatenate(all_nees)
     lo, hi = nees_bounds(len(e))
-    assert 4.0 <= e.mean() <= 12.0 and hi < 7.0, (e.mean(), lo, hi, len(e))
+    assert 2.5 <= e.mean() <= 9.0 and hi < 7.0, (e.mean(), lo, hi, len(e))
     assert np.median(np.concatenate(ratios)) > 4  # depth variance > 4x each lateral one
 
 
@@ -173,11 +211,18 @@ def test_covariance_is_consistent_and_depth_is_the_weak_axis(quick_session):
 def test_three_camera_rig(tmp_path_factory):
     """The same estimate with a third camera: every camera lands within 1 cm and
     0.5 deg (Nelder-Mead over 12 parameters), and localize uses all three."""
+    import subprocess
+    import sys
+
     from agrumi.localize import run_localize
     from agrumi.rig import run_calibrate_rig
-    from agrumi.sim.session import simulate
 
-    root = simulate(tmp_path_factory.mktemp("three") / "s", "quick", seed=2, n_external=3).path
+    # In a fresh process, through the CLI: the simulator forks its workers, and
+    # this process has by now run FFmpeg, OpenCV and AprilTag threads (a fork
+    # then aborted here once in a few runs).
+    root = tmp_path_factory.mktemp("three") / "s"
+    subprocess.run([sys.executable, "-m", "agrumi", "simulate", str(root), "--preset", "quick", "--seed", "2", "--cameras", "3", "--quiet"],
+                   check=True)
     r = run_calibrate_rig(root)
     truth = {n: T for n, (T, _) in read_rig_json(root / "groundtruth/rig.json").items()}
     errs = rig_errors(r.rig, truth)

@@ -14,13 +14,22 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 from concurrent.futures import ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .markers import TrackingDetector, aruco_detector, detect_aruco, marker_pose
+from .errors import AgrumiError
+from .markers import (
+    TrackingDetector,
+    aruco_cells,
+    aruco_detector,
+    detect_aruco,
+    marker_pose,
+    refine_corners_by_edges,
+)
 from .progress import ProgressFn, no_progress
 from .video import FrameIndex, VideoReader
 
@@ -36,6 +45,7 @@ class MarkerJob:
     sizes: dict[int, float] | None = None
     mask: np.ndarray | None = None  # uint8, 255 = ignore
     tracker: dict | None = field(default_factory=dict)  # TrackingDetector options; None = full search
+    edge_refine: bool = False  # corners from the edges (markers.refine_corners_by_edges), for small markers
 
 
 @dataclass
@@ -69,10 +79,12 @@ def detect_markers(jobs: list[MarkerJob], label: str = "detect", progress: Progr
             results.append(_detect_range(jobs[k], metas[k][0], a, b, lambda i, base=base: progress(label, base + i, total)))
             done += b - a
     else:
-        # Spawned, not forked: by now the process has run FFmpeg, OpenCV and
-        # AprilTag threads, and a fork of a threaded process can deadlock or
-        # abort. The cost is the workers' imports (~0.6 s) and that a script
-        # calling this needs the usual ``if __name__ == "__main__":`` guard.
+        # Processes, not threads: with threads the per-marker Python work and
+        # the GIL cost a third of the speed. Spawned, not forked: by now the
+        # process has run FFmpeg, OpenCV and AprilTag threads, and a fork of a
+        # threaded process aborted in the test suite. The cost is the workers'
+        # imports (~0.6 s) and that a script calling this needs the usual
+        # ``if __name__ == "__main__":`` guard (Python's rule for spawn).
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(min(workers, len(units)), mp_context=ctx, initializer=_init_worker,
                                  initargs=(counts := ctx.Array("i", len(units), lock=False),)) as pool:
@@ -80,7 +92,11 @@ def detect_markers(jobs: list[MarkerJob], label: str = "detect", progress: Progr
             while not all(f.done() for f in futures):
                 progress(label, sum(counts), total)
                 wait(futures, timeout=0.25)
-            results = [f.result() for f in futures]
+            try:
+                results = [f.result() for f in futures]
+            except BrokenProcessPool:
+                raise AgrumiError("marker detection: a worker process stopped before it started its work; a script that calls "
+                                  "agrumi must run it under 'if __name__ == \"__main__\":' (worker processes import the script)") from None
     progress(label, total, total)
     out = []
     for k, (index, fps, w, h) in enumerate(metas):
@@ -121,6 +137,8 @@ def _detect_range(job: MarkerJob, index: FrameIndex, start: int, stop: int, repo
                 gray = cv2.bitwise_and(gray, keep)
             tags = {}
             for mid, corners in finder(gray).items():
+                if job.edge_refine:
+                    corners = refine_corners_by_edges(gray, corners, cells=aruco_cells(job.dictionary))
                 if job.sizes is None:
                     tags[mid] = {"corners": corners}
                 else:

@@ -8,9 +8,11 @@ directly T_extcam_oncam; the rig (``output/rig.json``) puts it in the world.
 - One marker: IPPE's two solutions, the flipped one (the marker facing away)
   rejected; the frame is flagged ambiguous if the other fits nearly as well.
 - Several markers: SQPnP (no planarity needed), then Levenberg-Marquardt.
+- Corners: re-fitted from the marker's edges (``markers.refine_corners_by_edges``),
+  as OpenCV's SUBPIX pulls a small marker's corners inwards.
 - Covariance: sigma^2 (J^T J)^-1 of the pixel reprojection at the solution,
-  with sigma the session's pooled corner noise (RMS over all multi-marker
-  frames of that camera, dof-corrected). It is the 6x6 covariance of
+  with sigma the camera's typical corner noise (median over its multi-marker
+  frames) or the frame's own residual when that is larger. It is the 6x6 covariance of
   [position (m), rotation (rad)] of the on-board camera, both perturbations
   in the world frame; along the camera's line of sight it is much larger.
 
@@ -121,17 +123,35 @@ def multi_marker_pose(corners_px: dict[int, np.ndarray], layout: Layout, camera,
 
 
 def pooled_sigma_px(estimates: list[PoseEstimate], floor: float = 0.05) -> float:
-    """Corner noise from the residuals of all multi-marker frames (each has
-    2N - 6 degrees of freedom left)."""
-    ssr = sum(e.ssr_px2 for e in estimates if e.n_markers >= 2)
-    dof = sum(2 * e.n_points - 6 for e in estimates if e.n_markers >= 2)
-    return max(float(np.sqrt(ssr / dof)) if dof > 0 else 0.5, floor)
+    """The camera's typical corner noise: the mean residual variance (2N - 6
+    degrees of freedom left) of its multi-marker frames, leaving out those over
+    3x the median, so that a few blurred or half-hidden frames do not set it
+    for all (``frame_sigma_px`` handles those)."""
+    s2 = [e.ssr_px2 / (2 * e.n_points - 6) for e in estimates if e.n_markers >= 2 and 2 * e.n_points > 6]
+    if not s2:
+        return 0.5
+    s2 = np.asarray(s2)
+    return max(float(np.sqrt(np.mean(s2[s2 < 3 * np.median(s2)]))), floor)
+
+
+def frame_sigma_px(e: PoseEstimate, sigma_px: float) -> float:
+    """A frame's corner noise: the camera's, or the frame's own residual when
+    that is clearly worse (motion blur, a finger over a corner), so that its
+    pose is trusted less."""
+    from scipy.stats import chi2
+
+    dof = 2 * e.n_points - 6
+    if dof <= 0:
+        return sigma_px
+    s2 = e.ssr_px2 / dof
+    # only a misfit that the camera's noise explains less than 1 time in 100
+    return float(np.sqrt(s2)) if s2 > sigma_px**2 * chi2.ppf(0.99, dof) / dof else sigma_px
 
 
 def world_pose(e: PoseEstimate, T_world_cam: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
     """T_world_oc and its 6x6 covariance of [position, rotation] in the world frame."""
     info = e.J.T @ e.J
-    cov_cam = sigma_px**2 * np.linalg.pinv(info)
+    cov_cam = frame_sigma_px(e, sigma_px) ** 2 * np.linalg.pinv(info)
     B = np.zeros((6, 6))
     B[:3, :3] = B[3:, 3:] = T_world_cam[:3, :3]
     # The external camera's rotation carries both perturbations into the world
@@ -153,7 +173,10 @@ def body_marker_jobs(session: Session, tracker: bool = True) -> dict[str, Marker
     # The body markers are small in the external views (20-40 px): the coarse
     # search needs a 640-px-wide copy and OpenCV's default minimum size.
     opts = {"coarse_width": 640, "coarse_min_perimeter": 0.03, "coarse_every": 2, "full_every": 60} if tracker else None
-    return {n: MarkerJob(session.path(c.video), cfg.gripper.dictionary, ids, tracker=opts) for n, c in cfg.external_cameras.items()}
+    # Edge-fitted corners: OpenCV's SUBPIX pulls a small marker's corners
+    # 0.3 px inwards, which puts the pose about 1 cm too far at 1.2 m.
+    return {n: MarkerJob(session.path(c.video), cfg.gripper.dictionary, ids, tracker=opts, edge_refine=True)
+            for n, c in cfg.external_cameras.items()}
 
 
 def localize_frames(session: Session, rig: dict[str, np.ndarray], progress: ProgressFn = no_progress,

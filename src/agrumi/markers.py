@@ -50,6 +50,11 @@ def aruco_detector(dictionary: "str | cv2.aruco.Dictionary", subpixel: bool = Tr
     return cv2.aruco.ArucoDetector(d, params)
 
 
+def aruco_cells(dictionary: str) -> int:
+    """Width of a marker of a predefined dictionary in cells, its black border included."""
+    return aruco_dictionary(dictionary).markerSize + 2
+
+
 def detect_aruco(detector: cv2.aruco.ArucoDetector, gray: np.ndarray) -> dict[int, np.ndarray]:
     """{id: (4,2) corners TL, TR, BR, BL} of the markers found in a grey image."""
     corners, ids, _ = detector.detectMarkers(gray)
@@ -267,3 +272,69 @@ class TrackingDetector:
                     if mid in found:
                         out[mid] = found[mid]
         return out
+
+
+# -- corner refinement from the edges ----------------------------------------------------
+def refine_corners_by_edges(gray: np.ndarray, corners: np.ndarray, cells: int = 6, samples: int = 10, min_contrast: float = 20.0) -> np.ndarray:
+    """Corners of a dark square re-estimated as the intersections of its four
+    edges, each edge a line fitted through the points where the image crosses
+    half-way between the black border and the white margin.
+
+    OpenCV's SUBPIX refinement pulls the corners of a small, blurred marker
+    inwards (about 0.3 px on 30-px markers in the simulator, whose blur is
+    symmetric): the marker looks smaller, so its pose comes out farther away.
+    The half-way crossing of a symmetric blur sits on the true edge, so this is
+    unbiased. A corner whose edges cannot be measured is kept as it was.
+    ``cells``: the square's width in cells, black border included (6 for a
+    4x4 ArUco marker, 8 for tag36h11): the profiles stay within the border.
+    """
+    c = np.asarray(corners, np.float64)
+    side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+    cell = side / cells
+    reach = float(np.clip(0.6 * cell, 1.0, 4.0))
+    offs = np.linspace(-reach, reach, 17)
+    centre = c.mean(axis=0)
+    lines = []
+    for i in range(4):
+        a, b = c[i], c[(i + 1) % 4]
+        d = (b - a) / max(np.linalg.norm(b - a), 1e-9)
+        n = np.array([d[1], -d[0]])
+        if n @ ((a + b) / 2 - centre) < 0:
+            n = -n  # outwards
+        t = np.linspace(0.2, 0.8, samples)
+        base = a + t[:, None] * (b - a)
+        pts = base[:, None, :] + offs[None, :, None] * n  # (samples, offsets, 2)
+        prof = cv2.remap(gray, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR).astype(np.float64)
+        inner, outer = prof[:, :3].mean(1), prof[:, -3:].mean(1)
+        good = outer - inner > min_contrast
+        edge = []
+        for k in np.flatnonzero(good):
+            mid = (inner[k] + outer[k]) / 2
+            above = prof[k] >= mid
+            j = np.flatnonzero(~above[:-1] & above[1:])
+            if len(j) == 0:
+                continue
+            j = j[np.argmin(np.abs(offs[j]))]
+            f = (mid - prof[k, j]) / max(prof[k, j + 1] - prof[k, j], 1e-9)
+            edge.append(base[k] + (offs[j] + f * (offs[j + 1] - offs[j])) * n)
+        if len(edge) < 4:
+            lines.append(None)
+            continue
+        e = np.array(edge)
+        m = e.mean(0)
+        _, _, vt = np.linalg.svd(e - m)
+        lines.append((m, vt[0]))
+    out = c.copy()
+    for i in range(4):
+        l1, l2 = lines[(i - 1) % 4], lines[i]
+        if l1 is None or l2 is None:
+            continue
+        (p1, d1), (p2, d2) = l1, l2
+        A = np.array([d1, -d2]).T
+        if abs(np.linalg.det(A)) < 1e-6:
+            continue
+        s, _ = np.linalg.solve(A, p2 - p1)
+        x = p1 + s * d1
+        if np.linalg.norm(x - c[i]) < max(2.0, 0.5 * cell):  # a big jump means the edges were misread
+            out[i] = x
+    return out

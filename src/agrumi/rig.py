@@ -30,7 +30,12 @@ from . import formats
 from .config import Session, load_session
 from .errors import InputError
 from .geometry import invert, rotation_angle_deg, transform_from_rt
-from .markers import apriltag_detector, apriltag_object_corners, planar_pose_candidates
+from .markers import (
+    apriltag_detector,
+    apriltag_object_corners,
+    planar_pose_candidates,
+    refine_corners_by_edges,
+)
 from .progress import ProgressFn, no_progress
 from .video import VideoReader
 
@@ -230,18 +235,36 @@ def refine_rig(rig: dict[str, np.ndarray], mounts: dict[str, np.ndarray], camera
         oc = {i: init_oc[i] @ _unpack(x[off + 6 * slot[i]: off + 6 * slot[i] + 6]) for i in instants}
         return r, oc
 
+    # Residuals in batches (one projection per camera pair and per camera), in
+    # the order of the observations: the loop version spent 60 s in numpy calls.
+    pairs = sorted({(o.cam, o.owner) for o in obs})
+    tag_groups = [(c, w, np.array([k for k, o in enumerate(obs) if (o.cam, o.owner) == (c, w)])) for c, w in pairs]
+    measured = np.stack([o.corners for o in obs]) if obs else np.zeros((0, 4, 2))
+    body_cams = sorted({b.cam for b in body})
+    body_rows = {c: [k for k, b in enumerate(body) if b.cam == c] for c in body_cams}
+    body_obj = {c: np.concatenate([body[k].object_points for k in body_rows[c]]) for c in body_cams}
+    body_img = {c: np.concatenate([body[k].image_points for k in body_rows[c]]) for c in body_cams}
+    body_inst = {c: np.concatenate([[body[k].instant] * len(body[k].object_points) for k in body_rows[c]]) for c in body_cams}
+    # where each view's rows go in the residual vector (views in their given order)
+    sizes = [b.image_points.size for b in body]
+    starts = np.cumsum([0] + sizes)[:-1]
+    body_pos = {c: np.concatenate([np.arange(starts[k], starts[k] + sizes[k]) for k in body_rows[c]]) for c in body_cams}
+
     def residuals(x):
         r, oc = unpack(x)
-        out = []
-        for o in obs:
-            T = predicted_tag_pose(r, mounts, o.cam, o.owner)
-            px, _ = cameras[o.cam].project(tag_corners[o.owner] @ T[:3, :3].T + T[:3, 3])
-            out.append((px - o.corners).ravel())
-        for b in body:
-            T = invert(r[b.cam]) @ oc[b.instant]
-            px, _ = cameras[b.cam].project(b.object_points @ T[:3, :3].T + T[:3, 3])
-            out.append((px - b.image_points).ravel())
-        return np.concatenate(out) if out else np.zeros(0)
+        tag_res = np.zeros((len(obs), 4, 2))
+        for c, w, idx in tag_groups:
+            T = predicted_tag_pose(r, mounts, c, w)
+            px, _ = cameras[c].project(tag_corners[w] @ T[:3, :3].T + T[:3, 3])
+            tag_res[idx] = px[None] - measured[idx]
+        body_res = np.zeros(sum(sizes))
+        for c in body_cams:
+            Tc = invert(r[c])
+            T = np.stack([Tc @ oc[i] for i in instants])[np.searchsorted(instants, body_inst[c])]
+            pc = np.einsum("nij,nj->ni", T[:, :3, :3], body_obj[c]) + T[:, :3, 3]
+            px, _ = cameras[c].project(pc)
+            body_res[body_pos[c]] = (px - body_img[c]).ravel()
+        return np.concatenate([tag_res.ravel(), body_res])
 
     # Sparsity: a residual block depends on its camera's pose and, for the body,
     # on its instant's pose only.
@@ -329,6 +352,12 @@ def detect_tags(session: Session, n_frames: int = 60, progress: ProgressFn = no_
                     if owner is None or owner == name:
                         continue
                     known[tag_id] = corners
+                    # Edge-fitted corners, on tags big enough for it (cells of 7 px
+                    # or more): with 8.4-px cells (20 cm at 2.1 m, f = 700 px)
+                    # they cut the rig error several times; with 5-px cells
+                    # (f = 440 px) every view became ambiguous.
+                    if np.linalg.norm(corners[0] - corners[1]) / 8 >= 7.0:  # tag36h11: 8 cells, border included
+                        corners = refine_corners_by_edges(gray, corners, cells=8)
                     Ts, err = tag_pose(corners, cfg.external_cameras[owner].tag.size_m, cam)
                     if not Ts:
                         rej["flipped"] += 1
