@@ -179,8 +179,9 @@ def test_edge_fitted_corners_remove_the_inward_bias(quick_session):
 def test_covariance_is_consistent_and_depth_is_the_weak_axis(quick_session):
     """With the true rig (so that only the PnP is judged), the average NEES of
     the multi-marker poses is of the order of its 6 degrees of freedom but
-    below it (measured 3.8: the covariance is about 25 % conservative in
-    standard deviation, so it misses the 95 % chi-square bounds, 5.7-6.3), and
+    below it (measured 4.4 here, 5.5 on the paper preset: the covariance is
+    about 15 % conservative in standard deviation, so it misses the 95 %
+    chi-square bounds, 5.7-6.3), and
     the covariance is largest along the camera's line of sight."""
     from agrumi.localize import localize_frames
 

@@ -11,8 +11,9 @@ directly T_extcam_oncam; the rig (``output/rig.json``) puts it in the world.
 - Corners: re-fitted from the marker's edges (``markers.refine_corners_by_edges``),
   as OpenCV's SUBPIX pulls a small marker's corners inwards.
 - Covariance: sigma^2 (J^T J)^-1 of the pixel reprojection at the solution,
-  with sigma the camera's typical corner noise (median over its multi-marker
-  frames) or the frame's own residual when that is larger. It is the 6x6 covariance of
+  with sigma the camera's corner noise (pooled over its multi-marker frames
+  that it explains) or, for a frame it does not explain, that frame's own
+  residual. It is the 6x6 covariance of
   [position (m), rotation (rad)] of the on-board camera, both perturbations
   in the world frame; along the camera's line of sight it is much larger.
 
@@ -122,30 +123,42 @@ def multi_marker_pose(corners_px: dict[int, np.ndarray], layout: Layout, camera,
     return PoseEstimate(T, len(ids), float(np.sqrt(r2.mean())), float(r2.sum()), len(uv), _jacobian(camera, T, X), ambiguous)
 
 
+#: a frame whose residual the camera's corner noise explains less than 1 time
+#: in 100 is a misfit (blur, a finger over a corner): its own residual sets its noise
+MISFIT_QUANTILE = 0.99
+
+
+def _misfit(s2: float, dof: int, sigma2: float) -> bool:
+    from scipy.stats import chi2
+
+    return s2 > sigma2 * chi2.ppf(MISFIT_QUANTILE, dof) / dof
+
+
 def pooled_sigma_px(estimates: list[PoseEstimate], floor: float = 0.05) -> float:
-    """The camera's typical corner noise: the mean residual variance (2N - 6
-    degrees of freedom left) of its multi-marker frames, leaving out those over
-    3x the median, so that a few blurred or half-hidden frames do not set it
-    for all (``frame_sigma_px`` handles those)."""
-    s2 = [e.ssr_px2 / (2 * e.n_points - 6) for e in estimates if e.n_markers >= 2 and 2 * e.n_points > 6]
-    if not s2:
+    """The camera's corner noise: the pooled residual variance of its
+    multi-marker frames (2N - 6 degrees of freedom each), leaving out the
+    misfits, found by iterating from the median (a misfit depends on sigma)."""
+    fr = [(e.ssr_px2 / (2 * e.n_points - 6), 2 * e.n_points - 6) for e in estimates if e.n_markers >= 2 and 2 * e.n_points > 6]
+    if not fr:
         return 0.5
-    s2 = np.asarray(s2)
-    return max(float(np.sqrt(np.mean(s2[s2 < 3 * np.median(s2)]))), floor)
+    s2 = float(np.median([a for a, _ in fr]))
+    for _ in range(50):
+        keep = [(a, k) for a, k in fr if not _misfit(a, k, s2)]
+        new = sum(a * k for a, k in keep) / sum(k for _, k in keep)
+        if abs(new - s2) < 1e-12:
+            break
+        s2 = new
+    return max(float(np.sqrt(s2)), floor)
 
 
 def frame_sigma_px(e: PoseEstimate, sigma_px: float) -> float:
     """A frame's corner noise: the camera's, or the frame's own residual when
-    that is clearly worse (motion blur, a finger over a corner), so that its
-    pose is trusted less."""
-    from scipy.stats import chi2
-
+    the frame is a misfit, so that its pose is trusted less."""
     dof = 2 * e.n_points - 6
     if dof <= 0:
         return sigma_px
     s2 = e.ssr_px2 / dof
-    # only a misfit that the camera's noise explains less than 1 time in 100
-    return float(np.sqrt(s2)) if s2 > sigma_px**2 * chi2.ppf(0.99, dof) / dof else sigma_px
+    return float(np.sqrt(s2)) if _misfit(s2, dof, sigma_px**2) else sigma_px
 
 
 def world_pose(e: PoseEstimate, T_world_cam: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
