@@ -218,9 +218,7 @@ def test_three_camera_rig(tmp_path_factory):
     from agrumi.localize import run_localize
     from agrumi.rig import run_calibrate_rig
 
-    # In a fresh process, through the CLI: the simulator forks its workers, and
-    # this process has by now run FFmpeg, OpenCV and AprilTag threads (a fork
-    # then aborted here once in a few runs).
+    # through the CLI, in its own process, as a user would make it
     root = tmp_path_factory.mktemp("three") / "s"
     subprocess.run([sys.executable, "-m", "agrumi", "simulate", str(root), "--preset", "quick", "--seed", "2", "--cameras", "3", "--quiet"],
                    check=True)

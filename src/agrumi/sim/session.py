@@ -1,7 +1,7 @@
 """``simulate``: write a complete session folder with its ground truth.
 
 The session is read by the pipeline exactly as a real one is. Rendering runs
-frame-parallel on every core (forked workers, each frame seeded by its index,
+frame-parallel on every core (spawned workers, each frame seeded by its index,
 so the output does not depend on the number of workers).
 """
 
@@ -14,6 +14,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from .. import __version__, formats
@@ -22,7 +23,6 @@ from ..config import ImuNoise, Transform, validate_config
 from ..errors import InputError
 from ..geometry import invert
 from ..imu import GRAVITY_M_S2, UMI_GOPRO_T_IMU_CAM
-from ..parallel import fork_context
 from ..progress import ProgressFn, no_progress
 from ..video import VideoWriter
 from . import scene as sc
@@ -38,7 +38,13 @@ from .motion import (
 from .onboard import OnboardRenderer
 from .presets import Preset, get_preset
 
-_RENDERERS: dict = {}  # what forked workers render from
+_RENDERERS: dict = {}  # what the workers render from
+
+
+def _init_worker(renderers: dict) -> None:
+    global _RENDERERS
+    _RENDERERS = renderers
+    cv2.setNumThreads(1)  # the workers fill the cores
 
 
 def _render_one(job: tuple[str, int]) -> np.ndarray:
@@ -59,7 +65,7 @@ class VideoJob:
 
 def _render_videos(jobs: list[VideoJob], progress: ProgressFn, workers: int) -> None:
     """Render several videos at once: frames of all of them, interleaved in
-    proportion to their lengths, go to one pool of forked workers, and the main
+    proportion to their lengths, go to one pool of spawned workers, and the main
     process encodes each as it arrives (in order per video)."""
     global _RENDERERS
     _RENDERERS = {j.name: j.renderer for j in jobs}
@@ -68,7 +74,10 @@ def _render_videos(jobs: list[VideoJob], progress: ProgressFn, workers: int) -> 
     writers = {j.name: VideoWriter(j.path, j.renderer.cam.width, j.renderer.cam.height, j.fps, j.crf, j.preset) for j in jobs}
     done = {j.name: 0 for j in jobs}
     total = {j.name: j.n_frames for j in jobs}
-    pool = mp.get_context("fork").Pool(workers) if workers > 1 else None  # simulate() holds fork_context
+    # Spawned workers, each given the renderers once: a fork of a process that
+    # has already run other stages (FFmpeg, OpenCV, BLAS, AprilTag threads)
+    # crashed now and then in the test suite.
+    pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(_RENDERERS,)) if workers > 1 else None
     try:
         frames = pool.imap(_render_one, tasks, chunksize=4) if pool else map(_render_one, tasks)
         for (name, _), frame in zip(tasks, frames):
@@ -165,8 +174,7 @@ def simulate(
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
-        with fork_context():  # for the whole run, as the forked workers come and go
-            result = _write_session(tmp, p, seed, workers, progress)
+        result = _write_session(tmp, p, seed, workers, progress)
         if out.exists():
             trash = out.parent / f".{out.name}.old-{os.getpid()}"
             out.rename(trash)
