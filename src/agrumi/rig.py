@@ -324,7 +324,7 @@ def detect_tags(session: Session, n_frames: int = 60, progress: ProgressFn = no_
     and the count rejected per camera and reason."""
     cfg = session.config
     owners = {c.tag.id: name for name, c in cfg.external_cameras.items()}
-    det = apriltag_detector()  # one thread: worker threads and forked processes do not mix
+    det = apriltag_detector()  # one thread is enough: after the first sighting it reads small windows
     obs, checked, rejected = [], {}, {}
     for name, ec in cfg.external_cameras.items():
         cam = session.external_camera(name)
