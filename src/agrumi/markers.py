@@ -12,6 +12,9 @@ Marker frames (docs/conventions.md):
 
 from __future__ import annotations
 
+import atexit
+import functools
+
 import cv2
 import numpy as np
 
@@ -77,14 +80,24 @@ def apriltag_image(tag_id: int, cells_px: int = 16) -> np.ndarray:
     return cv2.aruco.generateImageMarker(d, tag_id, 8 * cells_px, borderBits=1)
 
 
+@functools.lru_cache(maxsize=None)
 def apriltag_detector(nthreads: int = 1, quad_decimate: float = 1.0, refine_edges: bool = False):
     """A pupil-apriltags detector for tag36h11, at full resolution. Edge
     refinement is off as in the AprilTag C library's reference detections
     (../shared/data/markers/apriltag), which it then reproduces to 0.15 px; it
-    exists to recover from decimation, which we do not use."""
+    exists to recover from decimation, which we do not use.
+
+    One detector per setting for the life of the process, never destroyed:
+    pupil-apriltags' ``Detector.__del__`` frees the tag family before the
+    detector that uses it, and crashes now and then (pupil-labs/apriltags
+    issues 34, 46 and 52; it crashed our test runs at random points, whenever
+    the garbage collector got to a detector). At exit its pointer is cleared,
+    so ``__del__`` does nothing; the process is ending anyway."""
     from pupil_apriltags import Detector
 
-    return Detector(families=APRILTAG_FAMILY, nthreads=nthreads, quad_decimate=quad_decimate, refine_edges=int(refine_edges))
+    det = Detector(families=APRILTAG_FAMILY, nthreads=nthreads, quad_decimate=quad_decimate, refine_edges=int(refine_edges))
+    atexit.register(setattr, det, "tag_detector_ptr", None)
+    return det
 
 
 def aruco_object_corners(size_m: float) -> np.ndarray:
