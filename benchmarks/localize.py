@@ -24,11 +24,10 @@ import numpy as np
 
 from agrumi.config import load_session
 from agrumi.evaluation import (
-    interpolate_poses,
     nees,
     nees_bounds,
-    pose_errors,
     rig_errors,
+    trajectory_errors,
 )
 from agrumi.formats import read_rig_json, read_tum
 from agrumi.localize import localize_frames
@@ -71,13 +70,10 @@ def main() -> None:
             print("| markers | frames | position error median (mm) | p90 (mm) | rotation error median (deg) | p90 (deg) | mean NEES | 95 % bounds |")
             print("|---|---|---|---|---|---|---|---|")
             ep, er, e6, n, cov = [], [], [], [], []
-            for cam, rows in res.rows.items():
-                ok = [r for r in rows if r["T"] is not None]
-                T = np.stack([r["T"] for r in ok])
-                p, R, inside = interpolate_poses(np.array([r["t"] for r in ok]) + offsets[cam], t, xyz, q)
-                a_, b_, c_ = pose_errors(T[:, :3, 3], T[:, :3, :3], p, R)
-                ep.append(a_[inside]); er.append(b_[inside]); e6.append(c_[inside])
-                n.append(np.array([r["n_markers"] for r in ok])[inside]); cov.append(np.stack([r["cov"] for r in ok])[inside])
+            for cam in res.rows:
+                tc, T, c, k, _ = res.posed(cam)
+                a_, b_, c_, inside = trajectory_errors(tc + offsets[cam], T, t, xyz, q)
+                ep.append(a_); er.append(b_); e6.append(c_); n.append(k[inside]); cov.append(c[inside])
             ep, er, e6, n, cov = map(np.concatenate, (ep, er, e6, n, cov))
             for lo, hi, name in ((1, 1, "1"), (2, 2, "2"), (3, 99, "3+"), (2, 99, ">= 2")):
                 m = (n >= lo) & (n <= hi)

@@ -17,10 +17,11 @@ from agrumi.evaluation import (
     interpolate_poses,
     nees,
     nees_bounds,
-    pose_errors,
     rig_errors,
+    trajectory_errors,
 )
 from agrumi.formats import read_marker_poses, read_rig_json, read_tum
+from agrumi.geometry import transform_from_pose
 
 
 def read_reference(path) -> list[tuple[int, np.ndarray]]:
@@ -57,14 +58,14 @@ def test_pupil_apriltags_reproduces_the_reference_corners(shared_data):
 def rig_run(quick_session):
     """calibrate-rig --refine and localize on the quick session."""
     from agrumi.localize import run_localize
-    from agrumi.rig import nelder_mead_rig, run_calibrate_rig
+    from agrumi.rig import run_calibrate_rig
 
     plain = run_calibrate_rig(quick_session)
     nm = dict(plain.rig)
     refined = run_calibrate_rig(quick_session, refine=True)
-    loc = run_localize(quick_session)
+    loc = run_localize(quick_session, detections=refined.body_detections)
     truth = {n: T for n, (T, _) in read_rig_json(quick_session / "groundtruth/rig.json").items()}
-    return {"nm": nm, "refined": refined, "loc": loc, "truth": truth, "nelder_mead_rig": nelder_mead_rig}
+    return {"nm": nm, "refined": refined, "loc": loc, "truth": truth}
 
 
 def test_rig_matches_the_ground_truth(rig_run):
@@ -102,13 +103,10 @@ def _localized(quick_session):
     out = {}
     for cam, d in poses.items():
         m = d["n_markers"] > 0
-        p_true, R_true, inside = interpolate_poses(d["t"][m] + gt[cam][1], t, xyz, q)
-        from scipy.spatial.transform import Rotation
-
-        p = np.stack([d["x"], d["y"], d["z"]], 1)[m]
-        R = Rotation.from_quat(np.stack([d["qx"], d["qy"], d["qz"], d["qw"]], 1)[m]).as_matrix()
-        ep, er, e6 = pose_errors(p, R, p_true, R_true)
-        out[cam] = {"ep": ep[inside], "er": er[inside], "e6": e6[inside], "n": d["n_markers"][m][inside], "cov": d["cov"][m][inside]}
+        T = np.stack([transform_from_pose(*pq) for pq in zip(np.stack([d["x"], d["y"], d["z"]], 1)[m],
+                                                             np.stack([d["qx"], d["qy"], d["qz"], d["qw"]], 1)[m])])
+        ep, er, e6, inside = trajectory_errors(d["t"][m] + gt[cam][1], T, t, xyz, q)
+        out[cam] = {"ep": ep, "er": er, "e6": e6, "n": d["n_markers"][m][inside], "cov": d["cov"][m][inside]}
     return poses, out
 
 
@@ -190,14 +188,10 @@ def test_covariance_is_consistent_and_depth_is_the_weak_axis(quick_session):
     res = localize_frames(s, {n: T for n, (T, _) in gt.items()})
     t, xyz, q = read_tum(quick_session / "groundtruth/trajectory.tum")
     all_nees, ratios = [], []
-    for cam, rows in res.rows.items():
-        ok = [r for r in rows if r["T"] is not None and r["n_markers"] >= 2]
-        ts = np.array([r["t"] for r in ok]) + gt[cam][1]
-        p_true, R_true, inside = interpolate_poses(ts, t, xyz, q)
-        T = np.stack([r["T"] for r in ok])
-        _, _, e6 = pose_errors(T[:, :3, 3], T[:, :3, :3], p_true, R_true)
-        cov = np.stack([r["cov"] for r in ok])
-        all_nees.append(nees(e6[inside], cov[inside]))
+    for cam in res.rows:
+        ts, T, cov, _, _ = res.posed(cam, min_markers=2)
+        _, _, e6, inside = trajectory_errors(ts + gt[cam][1], T, t, xyz, q)
+        all_nees.append(nees(e6, cov[inside]))
         sight = T[:, :3, 3] - gt[cam][0][:3, 3]
         u = sight / np.linalg.norm(sight, axis=1, keepdims=True)
         along = np.einsum("ni,nij,nj->n", u, cov[:, :3, :3], u)

@@ -33,6 +33,15 @@ def pose_errors(p: np.ndarray, R: np.ndarray, p_true: np.ndarray, R_true: np.nda
     return ep, er, e6
 
 
+def trajectory_errors(t_query: np.ndarray, T_est: np.ndarray, t: np.ndarray, xyz: np.ndarray,
+                      quat_xyzw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``pose_errors`` of estimated poses T_est (M,4,4) at ``t_query`` against a
+    trajectory, for the queries inside its span only, and the mask of those."""
+    p, R, inside = interpolate_poses(t_query, t, xyz, quat_xyzw)
+    ep, er, e6 = pose_errors(T_est[:, :3, 3], T_est[:, :3, :3], p, R)
+    return ep[inside], er[inside], e6[inside], inside
+
+
 def nees(e6: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Normalised estimation error squared per sample."""
     return np.einsum("ni,nij,nj->n", e6, np.linalg.inv(cov), e6)

@@ -177,7 +177,18 @@ def world_pose(e: PoseEstimate, T_world_cam: np.ndarray, sigma_px: float) -> tup
 class LocalizeResult:
     rows: dict[str, list[dict]]  # per camera, one dict per frame
     sigma_px: dict[str, float]
+    detections: dict  # per camera, detection.Detections: reusable with another rig
     outputs: list[Path] = field(default_factory=list)
+
+    def posed(self, cam: str, min_markers: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+        """The frames of ``cam`` posed from at least ``min_markers`` markers: their
+        times (camera clock), T_world_oc (N,4,4), covariances (N,6,6), marker
+        counts and rows."""
+        ok = [r for r in self.rows[cam] if r["T"] is not None and r["n_markers"] >= min_markers]
+        if not ok:
+            return np.zeros(0), np.zeros((0, 4, 4)), np.zeros((0, 6, 6)), np.zeros(0, int), []
+        return (np.array([r["t"] for r in ok]), np.stack([r["T"] for r in ok]), np.stack([r["cov"] for r in ok]),
+                np.array([r["n_markers"] for r in ok]), ok)
 
 
 def body_marker_jobs(session: Session, tracker: bool = True) -> dict[str, MarkerJob]:
@@ -193,14 +204,17 @@ def body_marker_jobs(session: Session, tracker: bool = True) -> dict[str, Marker
 
 
 def localize_frames(session: Session, rig: dict[str, np.ndarray], progress: ProgressFn = no_progress,
-                    tracker: bool = True, workers: int | None = None) -> LocalizeResult:
+                    tracker: bool = True, workers: int | None = None, detections: dict | None = None) -> LocalizeResult:
+    """Every external frame posed with ``rig``. ``detections`` (a previous
+    result's ``detections``) skips decoding and detecting again."""
     cfg = session.config
     if not cfg.gripper.body_markers:
         raise InputError(f"{session.root / 'session.yaml'}: gripper.body_markers is empty: nothing for the external cameras to localize")
     layout = Layout.from_config(cfg.gripper)
-    jobs = body_marker_jobs(session, tracker)
-    names = list(jobs)
-    dets = detect_markers([jobs[n] for n in names], "localize: detect", progress, workers)
+    if detections is None:
+        jobs = body_marker_jobs(session, tracker)
+        detections = dict(zip(jobs, detect_markers(list(jobs.values()), "localize: detect", progress, workers)))
+    names, dets = list(detections), list(detections.values())
     rows, sigmas = {}, {}
     for name, d in zip(names, dets):
         cam = session.external_camera(name)
@@ -215,11 +229,14 @@ def localize_frames(session: Session, rig: dict[str, np.ndarray], progress: Prog
             out.append({"frame": i, "t": float(t), "T": T, "cov": cov, "n_markers": e.n_markers, "rms_px": e.rms_px,
                         "ambiguous": e.ambiguous, "corners": {k: v["corners"] for k, v in d.tag_dicts[i].items()}})
         rows[name] = out
-    return LocalizeResult(rows, sigmas)
+    return LocalizeResult(rows, sigmas, detections)
 
 
-def run_localize(session_path: str | Path, progress: ProgressFn = no_progress, rig_path: str | Path | None = None) -> LocalizeResult:
-    """Localize every external frame and write ``output/marker_poses.csv``."""
+def run_localize(session_path: str | Path, progress: ProgressFn = no_progress, rig_path: str | Path | None = None,
+                 detections: dict | None = None) -> LocalizeResult:
+    """Localize every external frame and write ``output/marker_poses.csv``
+    (``detections``: those of an earlier run on the same session, e.g. the
+    bundle adjustment's, so the videos are not decoded again)."""
     session = load_session(session_path)
     path = Path(rig_path) if rig_path else session.output / "rig.json"
     if not path.is_file():
@@ -228,7 +245,7 @@ def run_localize(session_path: str | Path, progress: ProgressFn = no_progress, r
     missing = sorted(set(session.config.external_cameras) - set(rig))
     if missing:
         raise InputError(f"{path}: cameras: no pose for {', '.join(missing)} (run 'agrumi calibrate-rig' again)")
-    result = localize_frames(session, rig, progress)
+    result = localize_frames(session, rig, progress, detections=detections)
     out = session.output / "marker_poses.csv"
     formats.write_marker_poses(out, result.rows)
     result.outputs.append(out)
@@ -236,14 +253,15 @@ def run_localize(session_path: str | Path, progress: ProgressFn = no_progress, r
 
 
 def shared_body_views(session: Session, rig: dict[str, np.ndarray], progress: ProgressFn = no_progress,
-                      max_motion_m: float = 1e-3, max_views: int = 400) -> list:
+                      max_motion_m: float = 1e-3, max_views: int = 400) -> tuple[list, dict]:
     """Body-marker views for the bundle adjustment: instants where two or more
     cameras saw >= 2 markers while the gripper was so still that their frames,
     taken up to half a frame apart, see the same pose.
 
     The external cameras' clocks differ: their offset is found first, as the
     shift that best overlays their trajectories (each localized with the
-    Nelder-Mead rig)."""
+    Nelder-Mead rig). Also returns the body-marker detections, for localize.
+    """
     from .rig import BodyView
 
     res = localize_frames(session, rig, progress)
@@ -251,13 +269,13 @@ def shared_body_views(session: Session, rig: dict[str, np.ndarray], progress: Pr
     names = sorted(res.rows)
     tracks = {}
     for n in names:
-        ok = [r for r in res.rows[n] if r["T"] is not None and r["n_markers"] >= 2]
-        tracks[n] = (np.array([r["t"] for r in ok]), np.array([r["T"][:3, 3] for r in ok]), ok)
+        t, T, _, _, ok = res.posed(n, min_markers=2)
+        tracks[n] = (t, T[:, :3, 3], ok)
     views, instant = [], 0
     ref = names[0]
     t0, p0, rows0 = tracks[ref]
     if len(t0) < 10:
-        return []
+        return [], res.detections
     speed0 = np.linalg.norm(np.gradient(p0, t0, axis=0), axis=1)
     for other in names[1:]:
         t1, p1, rows1 = tracks[other]
@@ -280,7 +298,7 @@ def shared_body_views(session: Session, rig: dict[str, np.ndarray], progress: Pr
                 views.append(BodyView(cam, instant, np.concatenate([row["corners"][k] for k in ids]),
                                       np.concatenate([layout.corners[k] for k in ids]), rows0[a]["T"]))
             instant += 1
-    return views
+    return views, res.detections
 
 
 def relative_clock_offset(t0: np.ndarray, p0: np.ndarray, t1: np.ndarray, p1: np.ndarray, span_s: float = 2.0) -> float | None:

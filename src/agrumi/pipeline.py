@@ -67,7 +67,7 @@ def run_demo(
 
     rig = run_calibrate_rig(out, refine=True, progress=progress)
     stages.append("calibrate-rig --refine")
-    loc = run_localize(out, progress=progress)
+    loc = run_localize(out, progress=progress, detections=rig.body_detections)
     stages.append("localize")
     if gt and gt.rig and gt.trajectory:
         result.rig_errors, result.localize_errors = _trajectory_errors(session, rig.rig, loc)
@@ -77,7 +77,7 @@ def run_demo(
 def _trajectory_errors(session, rig: dict, loc) -> tuple[str, str]:
     import numpy as np
 
-    from .evaluation import interpolate_poses, pose_errors, rig_errors
+    from .evaluation import rig_errors, trajectory_errors
     from .formats import read_rig_json, read_tum
 
     truth = read_rig_json(session.path(session.config.groundtruth.rig))
@@ -85,15 +85,12 @@ def _trajectory_errors(session, rig: dict, loc) -> tuple[str, str]:
     rig_txt = ", ".join(f"{n} {dp * 1e3:.1f} mm / {dr:.2f} deg" for n, (dp, dr) in errs.items() if n != "cam0")
     t, xyz, q = read_tum(session.path(session.config.groundtruth.trajectory))
     ep, er = [], []
-    for cam, rows in loc.rows.items():
-        ok = [r for r in rows if r["T"] is not None and r["n_markers"] >= 2]
-        if not ok:
-            continue
-        T = np.stack([r["T"] for r in ok])
-        p, R, inside = interpolate_poses(np.array([r["t"] for r in ok]) + truth[cam][1], t, xyz, q)
-        a, b, _ = pose_errors(T[:, :3, 3], T[:, :3, :3], p, R)
-        ep.append(a[inside])
-        er.append(b[inside])
+    for cam in loc.rows:
+        tc, T, *_ = loc.posed(cam, min_markers=2)
+        if len(tc):
+            a, b, _, _ = trajectory_errors(tc + truth[cam][1], T, t, xyz, q)
+            ep.append(a)
+            er.append(b)
     if not ep:
         return rig_txt, "no frame with two or more body markers"
     ep, er = np.concatenate(ep), np.concatenate(er)

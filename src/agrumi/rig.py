@@ -315,6 +315,7 @@ class RigResult:
     observations: list[TagObservation]
     rejected: dict[str, dict[str, int]]
     refine: dict | None = None
+    body_detections: dict | None = None  # with refine: the body markers found, for run_localize
     outputs: list[Path] = field(default_factory=list)
 
 
@@ -407,11 +408,11 @@ def run_calibrate_rig(session_path: str | Path, refine: bool = False, n_frames: 
     rig = nelder_mead_rig(obs, mounts, init)
     cams = {n: session.external_camera(n) for n in cfg.external_cameras}
     sizes = {n: c.tag.size_m for n, c in cfg.external_cameras.items()}
-    summary = None
+    summary = body_detections = None
     if refine:
         from .localize import shared_body_views
 
-        body = shared_body_views(session, rig, progress)
+        body, body_detections = shared_body_views(session, rig, progress)
         rig, summary = refine_rig(rig, mounts, cams, sizes, obs, body)
     dp, dr = inconsistency(rig, mounts, obs)
     residuals = {}
@@ -427,7 +428,7 @@ def run_calibrate_rig(session_path: str | Path, refine: bool = False, n_frames: 
             "position_only_views": int((m & po).sum()),
             "tag_reprojection_px_rms": tag_reprojection_rms(rig, mounts, cams, sizes, obs, name),
         }
-    result = RigResult(rig, residuals, obs, rejected, summary)
+    result = RigResult(rig, residuals, obs, rejected, summary, body_detections)
     path = session.output / "rig.json"
     formats.write_rig_json(path, {n: (rig[n], None, residuals[n]) for n in cfg.external_cameras},
                            method="nelder-mead + bundle adjustment" if refine else "nelder-mead", refine=summary)
