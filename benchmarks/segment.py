@@ -4,12 +4,14 @@ Baseline (UMI's scripts/detect_aruco.py, in one process): every frame decoded
 by PyAV, ArucoDetector over the whole image at full resolution, each marker's
 pose from cv2.fisheye.undistortPoints and solvePnP. agrumi: TrackingDetector
 (windows around the last sightings, coarse-to-fine for lost markers, a full
-search every 30 frames) on both cores, poses from bearing vectors.
+search every 120 frames) on both cores, poses from bearing vectors.
 
 Both run in the same process on the same video; figures are medians of
 ``--repeat`` runs. Also reported: the share of the baseline's finger-marker
 detections agrumi keeps, their corner agreement, and frames/s on the same
-video upscaled to 2704x2028 (the GoPro's 2.7K).
+video upscaled to 2704x2028 (the GoPro's 2.7K), and decoding alone on both
+cores: no detector that reads every frame can beat the baseline by more than
+the baseline's time over that.
 
     python benchmarks/segment.py [SESSION] [--repeat 3] [--frames-2k7 300]
 """
@@ -83,6 +85,27 @@ def compare(base: list[dict], ours: list[dict], finger_ids) -> tuple[float, floa
     return kept / max(total, 1), float(np.max(errs)) if errs else float("nan")
 
 
+def _decode_range(video: Path, index, start: int, stop: int) -> int:
+    with VideoReader(video) as r:
+        return sum(1 for _ in r.frame_range(start, stop, index, gray=True, threads=1))
+
+
+def decode_only(video: Path) -> int:
+    """The floor under any detector that reads every frame: decoding alone, split
+    at keyframes over both cores exactly as agrumi's detection splits it."""
+    import multiprocessing as mp
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    workers = len(os.sched_getaffinity(0))
+    with VideoReader(video) as r:
+        index = r.index()
+        if len(index.chunks(workers)) == 1:  # one GOP: FFmpeg's own threads, as agrumi does then
+            return sum(1 for _ in r.frames(gray=True, threads=0))
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        return sum(pool.map(_decode_range, *zip(*[(video, index, a, b) for a, b in index.chunks(workers)])))
+
+
 def upscaled(video: Path, out: Path, n: int, size=(2704, 2028)) -> Path:
     with VideoReader(video) as r, VideoWriter(out, *size, r.fps) as w:
         for i, f in enumerate(r.frames()):
@@ -106,18 +129,21 @@ def main() -> None:
         fingers = (g.left_finger.id, g.right_finger.id)
         noop = lambda *x: None  # noqa: E731
         videos = [("paper", s.path(s.config.onboard.video))]
-        videos.append(("2704x2028", upscaled(videos[0][1], Path(tmp) / "v2k7.mp4", a.frames_2k7)))
+        videos.append(("upscaled", upscaled(videos[0][1], Path(tmp) / "v2k7.mp4", a.frames_2k7)))
         print(f"# segment detection benchmark ({len(__import__('os').sched_getaffinity(0))} cores, OpenCV {cv2.__version__}), median of {a.repeat}\n")
-        print("| video | frames | UMI baseline (s) | agrumi (s) | speed-up | baseline frames/s | agrumi frames/s | finger detections kept | max corner diff (px) |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        print("| video | frames | UMI baseline (s) | agrumi (s) | speed-up | baseline frames/s | agrumi frames/s | finger detections kept "
+              "| max corner diff (px) | decoding alone, both cores (s) | ceiling: baseline / decoding |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for name, video in videos:
             tb, base = timed(lambda v=video: umi_baseline(s, v, ids), a.repeat)
             to, ours = timed(lambda v=video: detect_video(s, v, ids, "x", noop).tag_dicts, a.repeat)
+            td, nd = timed(lambda v=video: decode_only(v), a.repeat)
+            assert nd == len(base), (nd, len(base))
             kept, cdiff = compare(base, ours, fingers)
             n = len(base)
             with VideoReader(video) as r:
                 res = f"{r.width}x{r.height}"
-            print(f"| {name} {res} | {n} | {tb:.2f} | {to:.2f} | {tb / to:.2f}x | {n / tb:.1f} | {n / to:.1f} | {kept:.2%} | {cdiff:.3f} |")
+            print(f"| {name} {res} | {n} | {tb:.2f} | {to:.2f} | {tb / to:.2f}x | {n / tb:.1f} | {n / to:.1f} | {kept:.2%} | {cdiff:.3f} | {td:.2f} | {tb / td:.2f}x |")
             sys.stdout.flush()
         accuracy(root)
 
