@@ -7,6 +7,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator, Optional
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.progress import (
@@ -188,6 +189,33 @@ def localize(
 
 
 @app.command()
+def track(
+    session: Path = typer.Argument(..., help="Session folder (or its session.yaml)."),
+    method: str = typer.Option("smoother", help="smoother (ESKF + RTS, the default), eskf (forward only) or markers (interpolated marker poses)."),
+    max_imu_gap: float = typer.Option(0.1, help="Longest IMU gap (s) accepted; a longer one is an error."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """The on-board camera's trajectory from the IMU and the marker poses (output/trajectory.tum and more)."""
+    from .track import run_track
+
+    r = _run(quiet, run_track, session, method=method, max_imu_gap_s=max_imu_gap)
+    if quiet:
+        return
+    o = r.offsets
+    imu = o["imu"]
+    std = f" +- {imu['std_s'] * 1e3:.1f} ms" if imu["std_s"] is not None else ""
+    out.print(f"IMU time offset {imu['time_offset_s'] * 1e3:.1f} ms{std} ({imu['method']})")
+    for cam, c in o["cameras"].items():
+        sd = f" +- {c['std_s'] * 1e3:.1f} ms" if c["std_s"] is not None else ""
+        out.print(f"{cam} clock offset {c['clock_offset_s']:.4f} s{sd} (to the IMU's clock {c['relative_to_imu_s']:.4f} s "
+                  f"+- {c['relative_std_s'] * 1e3:.1f} ms)")
+    if r.gravity is not None:
+        out.print(f"Gravity in the world frame {np.round(r.gravity, 3).tolist()} m/s^2; pose measurements used {r.accepted}, "
+                  f"gated out {r.rejected}")
+    out.print(f"{len(r.t)} frames, {int(r.lost.sum())} outside the marker poses' span (lost). Wrote " + ", ".join(str(x.name) for x in r.outputs))
+
+
+@app.command()
 def demo(
     out_dir: Path = typer.Argument(Path("agrumi-demo"), help="Folder for the demo session."),
     preset: str = typer.Option("paper", help="Simulator preset."),
@@ -218,4 +246,11 @@ def demo(
         out.print(f"Rig against the ground truth: {r.rig_errors}")
     if r.localize_errors:
         out.print(f"Localization against the ground truth: {r.localize_errors}")
+    if r.track_errors:
+        table = Table(title="Trajectory against the ground truth (world frame, no alignment)")
+        for col in ("method", "position RMSE (mm)", "max (mm)", "rotation RMSE (deg)", "max (deg)"):
+            table.add_column(col, justify="right")
+        for m, (pr, pm, rr, rm) in r.track_errors.items():
+            table.add_row(m, f"{pr * 1e3:.1f}", f"{pm * 1e3:.1f}", f"{rr:.2f}", f"{rm:.2f}")
+        out.print(table)
     out.print("Stages run: " + ", ".join(r.stages))

@@ -271,6 +271,46 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return a[:, 0], a[:, 1:4], a[:, 4:8]
 
 
+#: UMI's ORB-SLAM3 trajectory header (scripts_slam_pipeline reads it with pandas)
+UMI_TRAJECTORY_COLUMNS = ["frame_idx", "timestamp", "state", "is_lost", "is_keyframe", "x", "y", "z", "q_x", "q_y", "q_z", "q_w"]
+
+
+def write_umi_camera_trajectory(path: str | Path, t_s: np.ndarray, xyz: np.ndarray, quat_xyzw: np.ndarray, lost: np.ndarray) -> None:
+    """UMI's ``camera_trajectory.csv``, one row per video frame, as UMI's ORB-SLAM3
+    writes it: tracked rows have state 2 and is_lost ``false``; lost rows have
+    state 1, is_lost ``true`` and every pose field 0 (UMI sets their q_w to 1
+    before using them). No row is a keyframe: there is no map."""
+    lines = [",".join(UMI_TRAJECTORY_COLUMNS)]
+    for i, (t, p, q, bad) in enumerate(zip(t_s, xyz, quat_xyzw, lost)):
+        if bad:
+            lines.append(f"{i},{t:.6f},1,true,false,0,0,0,0,0,0,0")
+        else:
+            lines.append(f"{i},{t:.6f},2,false,false," + ",".join(f"{v:.9f}" for v in (*p, *q)))
+    write_text(path, "\n".join(lines) + "\n")
+
+
+def read_umi_camera_trajectory(path: str | Path) -> dict[str, np.ndarray]:
+    """Columns of a ``camera_trajectory.csv``; is_lost and is_keyframe as bool."""
+    import csv
+
+    path = Path(path)
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.reader(fh))
+    except FileNotFoundError:
+        raise FormatError(f"{path}: file not found") from None
+    if not rows or rows[0] != UMI_TRAJECTORY_COLUMNS:
+        raise FormatError(f"{path}: line 1: expected the header {','.join(UMI_TRAJECTORY_COLUMNS)}")
+    cols = list(zip(*rows[1:])) if len(rows) > 1 else [()] * len(UMI_TRAJECTORY_COLUMNS)
+    out = {}
+    for name, c in zip(UMI_TRAJECTORY_COLUMNS, cols):
+        if name in ("is_lost", "is_keyframe"):
+            out[name] = np.array([v.lower() == "true" for v in c], bool)
+        else:
+            out[name] = np.array(c, float)
+    return out
+
+
 def write_csv(path: str | Path, header: list[str], rows: np.ndarray, fmt: str = "%.9g") -> None:
     with atomic_path(path) as tmp:
         np.savetxt(tmp, rows, delimiter=",", header=",".join(header), comments="", fmt=fmt)

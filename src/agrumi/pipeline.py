@@ -25,6 +25,8 @@ class DemoResult:
     segment_errors: str = ""
     rig_errors: str = ""
     localize_errors: str = ""
+    #: {method: (position RMSE m, max m, rotation RMSE deg, max deg)}
+    track_errors: dict = field(default_factory=dict)
 
 
 def _is_agrumi_session(path: Path) -> bool:
@@ -71,7 +73,28 @@ def run_demo(
     stages.append("localize")
     if gt and gt.rig and gt.trajectory:
         result.rig_errors, result.localize_errors = _trajectory_errors(session, rig.rig, loc)
+    from .track import METHODS, run_track
+
+    # the default method last: its files are the ones left in output/
+    for method in sorted(METHODS, key=lambda m: m == "smoother"):
+        tr = run_track(out, method=method, progress=progress)
+        if gt and gt.trajectory:
+            result.track_errors[method] = track_errors(session, tr)
+    stages.append("track")
     return result
+
+
+def track_errors(session, tr) -> tuple[float, float, float, float]:
+    """Position RMSE and max (m), rotation RMSE and max (deg) of a track against
+    the ground truth, in the world frame with no alignment."""
+    import numpy as np
+
+    from .evaluation import trajectory_errors
+    from .formats import read_tum
+
+    t, xyz, q = read_tum(session.path(session.config.groundtruth.trajectory))
+    ep, er, _, _ = trajectory_errors(tr.t, tr.T_world_cam, t, xyz, q)
+    return float(np.sqrt(np.mean(ep ** 2))), float(ep.max()), float(np.sqrt(np.mean(er ** 2))), float(er.max())
 
 
 def _trajectory_errors(session, rig: dict, loc) -> tuple[str, str]:

@@ -1,0 +1,187 @@
+"""agrumi track on the quick preset (seed 1) against its ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from agrumi.cli import app
+from agrumi.config import load_session
+from agrumi.errors import InputError
+from agrumi.evaluation import interpolate_poses, trajectory_errors
+from agrumi.formats import (
+    read_csv,
+    read_imu_json,
+    read_json,
+    read_rig_json,
+    read_tum,
+    read_umi_camera_trajectory,
+)
+from agrumi.fusion import (
+    FusionOptions,
+    ImuSamples,
+    NoiseModel,
+    PoseMeasurements,
+    body_rates,
+    check_imu,
+    check_overlap,
+    estimate_time_offset,
+    fuse,
+    interpolate_markers,
+)
+from agrumi.track import load_imu, measurements, run_track
+
+
+def _truth(session_dir):
+    imu = read_json(session_dir / "groundtruth/imu.json")
+    rig = read_rig_json(session_dir / "groundtruth/rig.json")
+    return imu, {n: off for n, (_, off) in rig.items()}
+
+
+def _rmse(session, t, p, R):
+    tg, xyz, q = read_tum(session.path(session.config.groundtruth.trajectory))
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = R, p
+    ep, er, _, _ = trajectory_errors(t, T, tg, xyz, q)
+    return np.sqrt(np.mean(ep ** 2)), np.sqrt(np.mean(er ** 2))
+
+
+def test_time_offset_from_exact_rates_is_exact(quick_session):
+    """The gyro against rates from the true trajectory, sampled like an external
+    camera (30 Hz, 0.1 s windows): the IMU's true offset to 0.5 ms."""
+    s = load_session(quick_session)
+    truth, _ = _truth(quick_session)
+    imu = read_imu_json(s.path(s.config.onboard.imu.path))
+    tg, xyz, q = read_tum(s.path(s.config.groundtruth.trajectory))
+    t = np.arange(0.5, tg[-1] - 0.5, 1 / 30)
+    _, R, _ = interpolate_poses(t, tg, xyz, q)
+    ta, tb, w = body_rates(t, R, 1.5 / 30, lag=3)
+    R_ic = np.asarray(truth["T_imu_cam"])[:3, :3]
+    e = estimate_time_offset(imu.gyro.t_s, imu.gyro.values, ta, tb, w @ R_ic.T)
+    assert abs(e.offset_s - truth["time_offset_s"]) < 5e-4, (e, truth["time_offset_s"])
+    assert e.std_s < 1e-3
+    # a rotation the gyro cannot have made (no frame change) does not match it
+    wrong = estimate_time_offset(imu.gyro.t_s, imu.gyro.values, ta, tb, w)
+    assert wrong.rms_rad_s > 10 * e.rms_rad_s
+
+
+def test_track_recovers_the_clock_offsets(demo_result):
+    """time_offsets.json against the simulator's offsets: the cameras' clocks
+    relative to the IMU within 6 ms, and every offset to the session clock
+    within 10 ms (the paper preset, with 3x the storage-marker pixels, reaches
+    1.5 ms: docs/benchmarks.md)."""
+    root = demo_result.session
+    truth, cams = _truth(root)
+    off = read_json(root / "output/time_offsets.json")
+    assert abs(off["imu"]["time_offset_s"] - truth["time_offset_s"]) < 0.010, off["imu"]
+    for cam, c in off["cameras"].items():
+        assert abs(c["relative_to_imu_s"] - (cams[cam] + truth["time_offset_s"])) < 0.006, (cam, c)
+        assert abs(c["clock_offset_s"] - cams[cam]) < 0.010, (cam, c)
+        assert c["std_s"] > 0
+    # the session.yaml value (0) is 25 ms off: the estimate is an improvement
+    assert abs(off["imu"]["nominal_s"] - truth["time_offset_s"]) > 0.02
+
+
+def test_smoother_beats_the_filter_and_the_markers(demo_result):
+    """World-frame errors, no alignment (quick preset): the smoother within 10 mm
+    and 0.8 deg RMSE, and better than interpolated marker poses in both."""
+    e = demo_result.track_errors
+    assert set(e) == {"smoother", "eskf", "markers"}
+    sm, ek, mk = e["smoother"], e["eskf"], e["markers"]
+    assert sm[0] < 0.010 and sm[2] < 0.8, sm
+    assert sm[0] < mk[0] and sm[2] < mk[2] / 4, (sm, mk)
+    assert sm[0] < ek[0] and sm[2] <= ek[2], (sm, ek)
+    assert ek[2] < mk[2] / 4, (ek, mk)  # the IMU carries the rotation through occlusions and twists
+    assert mk[3] > 20  # the marker-only baseline visibly fails in the fast twists
+
+
+def test_fusion_with_the_true_offsets(quick_session):
+    """With the clocks known, what the fusion itself achieves on the quick
+    preset: smoother <= 3 mm / 0.5 deg RMSE, ESKF <= 4.5 mm, markers >= 2x worse;
+    gravity within 0.1 m/s^2 of the truth."""
+    s = load_session(quick_session)
+    truth, cams = _truth(quick_session)
+    imu = load_imu(s, 0.1)
+    imu = ImuSamples(imu.t - truth["time_offset_s"], imu.gyro, imu.accel)
+    from agrumi.formats import read_marker_poses
+
+    mp = read_marker_poses(s.output / "marker_poses.csv")
+    meas = measurements(mp, {"cameras": {c: {"clock_offset_s": o} for c, o in cams.items()}})
+    nz = s.config.onboard.imu.noise
+    noise = NoiseModel(nz.gyro_noise_density, nz.accel_noise_density, nz.gyro_random_walk, nz.accel_random_walk)
+    t = np.arange(0, 14, 1 / 60)
+    T_ic = np.asarray(truth["T_imu_cam"])
+    sm = fuse(imu, meas, t, T_ic, noise)
+    ek = fuse(imu, meas, t, T_ic, noise, FusionOptions(smooth=False))
+    p_m, R_m, _ = interpolate_markers(meas, t)
+    e_sm, e_ek, e_mk = _rmse(s, t, sm.p, sm.R), _rmse(s, t, ek.p, ek.R), _rmse(s, t, p_m, R_m)
+    assert e_sm[0] <= 0.003 and e_sm[1] <= 0.5, e_sm
+    assert e_ek[0] <= 0.0045, e_ek
+    assert e_mk[0] >= 2 * e_sm[0] and e_mk[1] >= 2 * e_sm[1], (e_mk, e_sm)
+    assert np.linalg.norm(sm.gravity - truth["gravity_world_m_s2"]) < 0.1, sm.gravity
+    assert sm.accepted > 300 and sm.rejected < sm.accepted / 3
+    # the covariance says where it is unsure: far from a marker update the std grows
+    far = sm.since_update > 0.3
+    if far.any():
+        assert np.median(sm.pos_std[far]) > np.median(sm.pos_std[sm.since_update < 0.05])
+
+
+def test_track_outputs(demo_result):
+    """One row per on-board frame in every file; UMI's CSV header, booleans and
+    lost rows; the TCP moved by tcp_offset_m in the camera frame."""
+    root = demo_result.session
+    s = load_session(root)
+    n = len(read_csv(root / "output/signals.csv", ["t"])["t"])
+    t, xyz, q = read_tum(root / "output/trajectory.tum")
+    assert len(t) == n and np.allclose(np.diff(t), t[1] - t[0])
+    tt, txyz, tq = read_tum(root / "output/tcp_trajectory.tum")
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_quat(q).as_matrix()
+    np.testing.assert_allclose(txyz, xyz + R @ np.asarray(s.config.gripper.tcp_offset_m), atol=2e-8)
+    np.testing.assert_allclose(tq, q)
+    csv = read_umi_camera_trajectory(root / "output/camera_trajectory.csv")
+    assert len(csv["frame_idx"]) == n and (csv["frame_idx"] == np.arange(n)).all()
+    ok = ~csv["is_lost"]
+    np.testing.assert_allclose(np.column_stack([csv["x"], csv["y"], csv["z"]])[ok], xyz[ok], atol=1e-8)
+    assert (csv["state"][ok] == 2).all() and (csv["state"][~ok] == 1).all()
+    assert (np.column_stack([csv[k] for k in ("x", "y", "z", "q_x", "q_y", "q_z", "q_w")])[~ok] == 0).all()
+    assert ok.mean() > 0.95
+    header = (root / "output/camera_trajectory.csv").read_text().splitlines()[0]
+    assert header == "frame_idx,timestamp,state,is_lost,is_keyframe,x,y,z,q_x,q_y,q_z,q_w"
+    qual = read_csv(root / "output/trajectory_quality.csv", ["t", "pos_std_m", "rot_std_deg", "since_update_s"])
+    assert len(qual["t"]) == n and (qual["pos_std_m"] > 0).all() and np.median(qual["pos_std_m"]) < 0.01
+    off = read_json(root / "output/time_offsets.json")
+    assert off["method"] == "smoother" and len(off["gravity_world_m_s2"]) == 3
+
+
+def test_cli_track(demo_result):
+    r = CliRunner().invoke(app, ["track", str(demo_result.session), "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert r.output == ""
+    r = CliRunner().invoke(app, ["track", str(demo_result.session), "--method", "kalman", "--quiet"])
+    assert r.exit_code != 0 and "--method: 'kalman' is not one of smoother, eskf, markers" in r.output
+
+
+def test_bad_imu_and_poses_are_clear_errors(tmp_path, quick_session):
+    t = np.arange(100) * 0.005
+    z = np.zeros((100, 3))
+    back = t.copy()
+    back[50] = back[48]
+    with pytest.raises(InputError, match=r"IMU: timestamps go backwards or repeat at sample 50 \(t = 0.240000 s"):
+        check_imu(ImuSamples(back, z, z), 0.1)
+    gap = t.copy()
+    gap[60:] += 0.5
+    with pytest.raises(InputError, match=r"a gap of 0.505 s from t = 0.295 s \(sample 59\), longer than the 0.1 s limit"):
+        check_imu(ImuSamples(gap, z, z), 0.1)
+    meas = PoseMeasurements(np.array([5.0, 6.0]), np.zeros((2, 3)), np.tile(np.eye(3), (2, 1, 1)), np.tile(np.eye(6), (2, 1, 1)), np.zeros(2))
+    with pytest.raises(InputError, match=r"no overlap in time: the IMU covers 0.000..0.495 s and the poses 5.000..6.000 s"):
+        check_overlap(ImuSamples(t, z, z), meas)
+    # a session with no marker poses yet says which stage to run
+    import shutil
+
+    dst = tmp_path / "s"
+    shutil.copytree(quick_session, dst, ignore=shutil.ignore_patterns("marker_poses.csv"))
+    with pytest.raises(InputError, match=r"marker_poses.csv: no marker poses \(run 'agrumi localize"):
+        run_track(dst)
