@@ -57,7 +57,7 @@ def main() -> None:
         print("\n| clock | estimate (ms) | std (ms) | truth (ms) | error (ms) |")
         print("|---|---|---|---|---|")
         rows = [("IMU", off["imu"]["time_offset_s"], off["imu"]["std_s"], imu["time_offset_s"])]
-        rows += [(c, v["clock_offset_s"], v["std_s"], cams[c][1]) for c, v in off["cameras"].items()]
+        rows += [(c, v["clock_offset_s"], v["std_s"], cams[c][1]) for c, v in off["cameras"].items() if v["clock_offset_s"] is not None]
         for name, est, std, true in rows:
             sd = f"{std * 1e3:.2f}" if std is not None else "-"
             print(f"| {name} | {est * 1e3:.2f} | {sd} | {true * 1e3:.2f} | {(est - true) * 1e3:+.2f} |")

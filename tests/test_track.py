@@ -185,3 +185,28 @@ def test_bad_imu_and_poses_are_clear_errors(tmp_path, quick_session):
     shutil.copytree(quick_session, dst, ignore=shutil.ignore_patterns("marker_poses.csv"))
     with pytest.raises(InputError, match=r"marker_poses.csv: no marker poses \(run 'agrumi localize"):
         run_track(dst)
+
+
+def test_a_camera_too_rarely_seen_to_time_is_left_out(tmp_path, quick_session):
+    """A camera with fewer than 40 multi-marker frames cannot be timed: its poses
+    are dropped (and said so), the others still give a trajectory."""
+    import shutil
+
+    dst = tmp_path / "s"
+    shutil.copytree(quick_session, dst)
+    lines = (dst / "output/marker_poses.csv").read_text().splitlines()
+    cam1 = [x for x in lines[1:] if x.startswith("cam1,")]
+    kept = [lines[0]] + [x for x in lines[1:] if x.startswith("cam0,")] + cam1[:30]
+    (dst / "output/marker_poses.csv").write_text("\n".join(kept) + "\n")
+    r = run_track(dst)
+    c1 = r.offsets["cameras"]["cam1"]
+    assert c1["clock_offset_s"] is None and "frames with two or more body markers" in c1["dropped"]
+    assert r.offsets["cameras"]["cam0"]["clock_offset_s"] is not None
+    from agrumi.pipeline import track_errors
+
+    pos_rmse, _, rot_rmse, _ = track_errors(load_session(dst), r)
+    assert pos_rmse < 0.02 and rot_rmse < 1.0, (pos_rmse, rot_rmse)
+    # with no camera left, a clear error
+    (dst / "output/marker_poses.csv").write_text("\n".join([lines[0]] + cam1[:30]) + "\n")
+    with pytest.raises(InputError, match="no camera can be timed against the IMU: cam1: only"):
+        run_track(dst)

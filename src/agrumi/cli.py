@@ -206,6 +206,9 @@ def track(
     std = f" +- {imu['std_s'] * 1e3:.1f} ms" if imu["std_s"] is not None else ""
     out.print(f"IMU time offset {imu['time_offset_s'] * 1e3:.1f} ms{std} ({imu['method']})")
     for cam, c in o["cameras"].items():
+        if c["clock_offset_s"] is None:
+            out.print(f"[yellow]{cam}: {c['dropped']}[/]")
+            continue
         sd = f" +- {c['std_s'] * 1e3:.1f} ms" if c["std_s"] is not None else ""
         out.print(f"{cam} clock offset {c['clock_offset_s']:.4f} s{sd} (to the IMU's clock {c['relative_to_imu_s']:.4f} s "
                   f"+- {c['relative_std_s'] * 1e3:.1f} ms)")

@@ -41,6 +41,8 @@ METHODS = ("smoother", "eskf", "markers")
 RATE_WINDOW_S = 0.1
 #: an IMU offset estimate worse than this is not trusted over session.yaml's (s)
 MAX_IMU_OFFSET_STD_S = 0.01
+#: frames with two or more body markers a camera needs for its clock offset
+MIN_RATE_FRAMES = 40
 
 
 @dataclass
@@ -127,13 +129,15 @@ def estimate_offsets(session: Session, imu: ImuSamples, marker_poses: dict, R_im
     by their inverse variances; with none, session.yaml's value stands."""
     nominal = session.config.onboard.imu.time_offset_s
     R_ic = R_imu_cam[:3, :3]
-    rel = {}
+    rel, dropped = {}, {}
     for cam in sorted(marker_poses):
         t, _, R, _, n = camera_poses(marker_poses, cam)
         multi = n >= 2  # single-marker rotations are too noisy for rates
-        if multi.sum() < 40:
-            raise InputError(f"{session.output / 'marker_poses.csv'}: camera {cam}: only {int(multi.sum())} frames with "
-                             "two or more body markers; at least 40 are needed to find its clock offset")
+        if multi.sum() < MIN_RATE_FRAMES:
+            # too few views to time this camera: its poses are left out, not trusted at a guessed time
+            dropped[cam] = (f"only {int(multi.sum())} frames with two or more body markers; {MIN_RATE_FRAMES} are "
+                            "needed to find its clock offset, so its poses are not used")
+            continue
         lag, dt = _rate_lag(t[multi])
         ta, tb, w = body_rates(t[multi], R[multi], 1.5 * dt, lag)
         rel[cam] = estimate_time_offset(imu.t, imu.gyro, ta, tb, w @ R_ic.T, span_s=span_s)  # IMU time - camera time
@@ -159,6 +163,11 @@ def estimate_offsets(session: Session, imu: ImuSamples, marker_poses: dict, R_im
     else:
         o_imu, std, how = nominal, None, "session.yaml's value (no usable storage-marker views: run 'agrumi segment' first)"
     offsets = {"imu": {"time_offset_s": o_imu, "std_s": std, "nominal_s": nominal, "method": how}, "cameras": {}}
+    if not rel:
+        raise InputError(f"{session.output / 'marker_poses.csv'}: no camera can be timed against the IMU: "
+                         + "; ".join(f"{c}: {why}" for c, why in dropped.items()))
+    for cam, why in dropped.items():
+        offsets["cameras"][cam] = {"clock_offset_s": None, "std_s": None, "dropped": why}
     for cam, d in rel.items():
         sd = float(np.hypot(d.std_s, std)) if std is not None else None
         offsets["cameras"][cam] = {"clock_offset_s": d.offset_s - o_imu, "std_s": sd, "relative_to_imu_s": d.offset_s,
@@ -170,6 +179,8 @@ def measurements(marker_poses: dict, offsets: dict) -> PoseMeasurements:
     """Every camera's poses on the session clock, in time order."""
     parts = []
     for k, cam in enumerate(sorted(marker_poses)):
+        if offsets["cameras"].get(cam, {}).get("clock_offset_s") is None:
+            continue  # a camera that could not be timed
         t, p, R, cov, _ = camera_poses(marker_poses, cam)
         parts.append((t + offsets["cameras"][cam]["clock_offset_s"], p, R, cov, np.full(len(t), k)))
     t = np.concatenate([x[0] for x in parts])
