@@ -272,13 +272,18 @@ def test_localize_needs_a_rig(quick_session, tmp_path):
         run_localize(root)
 
 
-def test_cli_calibrate_rig_and_localize(rig_run, quick_session):
+def test_cli_calibrate_rig_and_localize(rig_run, quick_session, tmp_path):
+    import shutil
+
     from typer.testing import CliRunner
 
     from agrumi.cli import app
 
-    res = CliRunner().invoke(app, ["calibrate-rig", str(quick_session)])
+    # on a copy: the shared session keeps the refined rig that later stages' tests use
+    root = tmp_path / "s"
+    shutil.copytree(quick_session, root)
+    res = CliRunner().invoke(app, ["calibrate-rig", str(root)])
     assert res.exit_code == 0, res.output
     assert "cam1" in res.output and "rig.json" in res.output
-    res = CliRunner().invoke(app, ["localize", str(quick_session), "--quiet"])
+    res = CliRunner().invoke(app, ["localize", str(root), "--quiet"])
     assert res.exit_code == 0 and res.output == ""
