@@ -289,26 +289,37 @@ def write_umi_camera_trajectory(path: str | Path, t_s: np.ndarray, xyz: np.ndarr
     write_text(path, "\n".join(lines) + "\n")
 
 
-def read_umi_camera_trajectory(path: str | Path) -> dict[str, np.ndarray]:
-    """Columns of a ``camera_trajectory.csv``; is_lost and is_keyframe as bool."""
+def _csv_rows(path: Path, header: list[str], expected: str) -> list[tuple[int, list[str]]]:
+    """(line number, fields) of every data row of a CSV that must start with
+    ``header`` exactly and have as many fields on every line."""
     import csv
 
-    path = Path(path)
     try:
         with open(path, newline="") as fh:
             rows = list(csv.reader(fh))
     except FileNotFoundError:
         raise FormatError(f"{path}: file not found") from None
-    if not rows or rows[0] != UMI_TRAJECTORY_COLUMNS:
-        raise FormatError(f"{path}: line 1: expected the header {','.join(UMI_TRAJECTORY_COLUMNS)}")
-    cols = list(zip(*rows[1:])) if len(rows) > 1 else [()] * len(UMI_TRAJECTORY_COLUMNS)
-    out = {}
-    for name, c in zip(UMI_TRAJECTORY_COLUMNS, cols):
-        if name in ("is_lost", "is_keyframe"):
-            out[name] = np.array([v.lower() == "true" for v in c], bool)
-        else:
-            out[name] = np.array(c, float)
-    return out
+    if not rows or rows[0] != header:
+        raise FormatError(f"{path}: line 1: expected {expected}")
+    for k, r in enumerate(rows[1:], start=2):
+        if len(r) != len(header):
+            raise FormatError(f"{path}: line {k}: {len(r)} fields, expected {len(header)}")
+    return list(enumerate(rows[1:], start=2))
+
+
+def read_umi_camera_trajectory(path: str | Path) -> dict[str, np.ndarray]:
+    """Columns of a ``camera_trajectory.csv``; is_lost and is_keyframe as bool."""
+    path = Path(path)
+    rows = _csv_rows(path, UMI_TRAJECTORY_COLUMNS, f"the header {','.join(UMI_TRAJECTORY_COLUMNS)}")
+    flags = {UMI_TRAJECTORY_COLUMNS.index(c) for c in ("is_lost", "is_keyframe")}
+    vals = []
+    for k, r in rows:
+        try:
+            vals.append([float(v) if i not in flags else v.lower() == "true" for i, v in enumerate(r)])
+        except ValueError:
+            raise FormatError(f"{path}: line {k}: non-numeric field") from None
+    a = np.array(vals, float).reshape(-1, len(UMI_TRAJECTORY_COLUMNS))
+    return {name: a[:, i].astype(bool) if i in flags else a[:, i] for i, name in enumerate(UMI_TRAJECTORY_COLUMNS)}
 
 
 def write_csv(path: str | Path, header: list[str], rows: np.ndarray, fmt: str = "%.9g") -> None:
@@ -426,20 +437,10 @@ def write_marker_poses(path: str | Path, rows: dict[str, list[dict]]) -> None:
 
 def read_marker_poses(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
     """{camera: {column: array}} of a marker_poses.csv, plus ``cov`` (N,6,6)."""
-    import csv
-
     path = Path(path)
-    try:
-        with open(path, newline="") as fh:
-            rows = list(csv.reader(fh))
-    except FileNotFoundError:
-        raise FormatError(f"{path}: file not found") from None
-    if not rows or rows[0] != MARKER_POSE_COLUMNS:
-        raise FormatError(f"{path}: line 1: expected the marker_poses header ({', '.join(MARKER_POSE_COLUMNS[:13])}, cov_00..cov_55)")
+    rows = _csv_rows(path, MARKER_POSE_COLUMNS, f"the marker_poses header ({', '.join(MARKER_POSE_COLUMNS[:13])}, cov_00..cov_55)")
     out: dict[str, list] = {}
-    for k, r in enumerate(rows[1:], start=2):
-        if len(r) != len(MARKER_POSE_COLUMNS):
-            raise FormatError(f"{path}: line {k}: {len(r)} fields, expected {len(MARKER_POSE_COLUMNS)}")
+    for k, r in rows:
         try:
             out.setdefault(r[0], []).append([float(v) for v in r[1:]])
         except ValueError:
