@@ -19,32 +19,21 @@ from agrumi.formats import (
     read_umi_camera_trajectory,
 )
 from agrumi.fusion import (
-    FusionOptions,
     ImuSamples,
-    NoiseModel,
     PoseMeasurements,
     body_rates,
     check_imu,
     check_overlap,
     estimate_time_offset,
-    fuse,
-    interpolate_markers,
 )
-from agrumi.track import load_imu, measurements, run_track
+from agrumi.pipeline import track_errors
+from agrumi.track import load_track_inputs, run_track, track_with
 
 
 def _truth(session_dir):
     imu = read_json(session_dir / "groundtruth/imu.json")
     rig = read_rig_json(session_dir / "groundtruth/rig.json")
     return imu, {n: off for n, (_, off) in rig.items()}
-
-
-def _rmse(session, t, p, R):
-    tg, xyz, q = read_tum(session.path(session.config.groundtruth.trajectory))
-    T = np.tile(np.eye(4), (len(t), 1, 1))
-    T[:, :3, :3], T[:, :3, 3] = R, p
-    ep, er, _, _ = trajectory_errors(t, T, tg, xyz, q)
-    return np.sqrt(np.mean(ep ** 2)), np.sqrt(np.mean(er ** 2))
 
 
 def test_time_offset_from_exact_rates_is_exact(quick_session):
@@ -102,29 +91,48 @@ def test_fusion_with_the_true_offsets(quick_session):
     gravity within 0.1 m/s^2 of the truth."""
     s = load_session(quick_session)
     truth, cams = _truth(quick_session)
-    imu = load_imu(s, 0.1)
-    imu = ImuSamples(imu.t - truth["time_offset_s"], imu.gyro, imu.accel)
-    from agrumi.formats import read_marker_poses
-
-    mp = read_marker_poses(s.output / "marker_poses.csv")
-    meas = measurements(mp, {"cameras": {c: {"clock_offset_s": o} for c, o in cams.items()}})
-    nz = s.config.onboard.imu.noise
-    noise = NoiseModel(nz.gyro_noise_density, nz.accel_noise_density, nz.gyro_random_walk, nz.accel_random_walk)
-    t = np.arange(0, 14, 1 / 60)
-    T_ic = np.asarray(truth["T_imu_cam"])
-    sm = fuse(imu, meas, t, T_ic, noise)
-    ek = fuse(imu, meas, t, T_ic, noise, FusionOptions(smooth=False))
-    p_m, R_m, _ = interpolate_markers(meas, t)
-    e_sm, e_ek, e_mk = _rmse(s, t, sm.p, sm.R), _rmse(s, t, ek.p, ek.R), _rmse(s, t, p_m, R_m)
-    assert e_sm[0] <= 0.003 and e_sm[1] <= 0.5, e_sm
+    inputs = load_track_inputs(quick_session)
+    offsets = {"imu": {"time_offset_s": truth["time_offset_s"]}, "cameras": {c: {"clock_offset_s": o} for c, o in cams.items()}}
+    sm, ek, mk = (track_with(inputs, offsets, m) for m in ("smoother", "eskf", "markers"))
+    e_sm, e_ek, e_mk = (track_errors(s, r) for r in (sm, ek, mk))  # (pos RMSE, max, rot RMSE, max)
+    assert e_sm[0] <= 0.003 and e_sm[2] <= 0.5, e_sm
     assert e_ek[0] <= 0.0045, e_ek
-    assert e_mk[0] >= 2 * e_sm[0] and e_mk[1] >= 2 * e_sm[1], (e_mk, e_sm)
+    assert e_mk[0] >= 2 * e_sm[0] and e_mk[2] >= 2 * e_sm[2], (e_mk, e_sm)
     assert np.linalg.norm(sm.gravity - truth["gravity_world_m_s2"]) < 0.1, sm.gravity
     assert sm.accepted > 300 and sm.rejected < sm.accepted / 3
-    # the covariance says where it is unsure: far from a marker update the std grows
-    far = sm.since_update > 0.3
-    if far.any():
-        assert np.median(sm.pos_std[far]) > np.median(sm.pos_std[sm.since_update < 0.05])
+
+
+def test_smoother_bridges_a_one_second_blackout(quick_session):
+    """Every camera's poses removed from 6 to 7 s (the occlusion issue's 1-s
+    blackout), clocks known: inside the gap the smoother stays within 1 cm
+    (the issue asks 2 cm) where the forward filter and the interpolated
+    markers drift further, and the smoother's std grows there."""
+    from dataclasses import replace
+
+    from agrumi.track import CameraPoses
+
+    s = load_session(quick_session)
+    truth, cams = _truth(quick_session)
+    inputs = load_track_inputs(quick_session)
+    offsets = {"imu": {"time_offset_s": truth["time_offset_s"]}, "cameras": {c: {"clock_offset_s": o} for c, o in cams.items()}}
+
+    def blind(c: CameraPoses, off: float) -> CameraPoses:
+        keep = (c.t + off < 6.0) | (c.t + off > 7.0)
+        return CameraPoses(c.t[keep], c.p[keep], c.R[keep], c.cov[keep], c.n_markers[keep])
+
+    gapped = replace(inputs, cameras={c: blind(cp, cams[c]) for c, cp in inputs.cameras.items()})
+    tg, xyz, q = read_tum(s.path(s.config.groundtruth.trajectory))
+    worst = {}
+    for method in ("smoother", "eskf", "markers"):
+        r = track_with(gapped, offsets, method)
+        ep, _, _, inside = trajectory_errors(r.t, r.T_world_cam, tg, xyz, q)
+        gap = ((r.t > 6.0) & (r.t < 7.0))[inside]
+        worst[method] = ep[gap].max()
+        if method == "smoother":
+            assert r.since_update[(r.t > 6.2) & (r.t < 6.8)].min() > 0.2
+            assert np.median(r.pos_std[(r.t > 6.2) & (r.t < 6.8)]) > 2 * np.median(r.pos_std[(r.t < 5.5) | (r.t > 7.5)])
+    assert worst["smoother"] < 0.010, worst
+    assert worst["eskf"] > 2 * worst["smoother"] and worst["markers"] > 2 * worst["smoother"], worst
 
 
 def test_track_outputs(demo_result):
@@ -170,11 +178,11 @@ def test_bad_imu_and_poses_are_clear_errors(tmp_path, quick_session):
     back = t.copy()
     back[50] = back[48]
     with pytest.raises(InputError, match=r"IMU: timestamps go backwards or repeat at sample 50 \(t = 0.240000 s"):
-        check_imu(ImuSamples(back, z, z), 0.1)
+        check_imu(back, 0.1)
     gap = t.copy()
     gap[60:] += 0.5
     with pytest.raises(InputError, match=r"a gap of 0.505 s from t = 0.295 s \(sample 59\), longer than the 0.1 s limit"):
-        check_imu(ImuSamples(gap, z, z), 0.1)
+        check_imu(gap, 0.1)
     meas = PoseMeasurements(np.array([5.0, 6.0]), np.zeros((2, 3)), np.tile(np.eye(3), (2, 1, 1)), np.tile(np.eye(6), (2, 1, 1)), np.zeros(2))
     with pytest.raises(InputError, match=r"no overlap in time: the IMU covers 0.000..0.495 s and the poses 5.000..6.000 s"):
         check_overlap(ImuSamples(t, z, z), meas)
@@ -202,8 +210,6 @@ def test_a_camera_too_rarely_seen_to_time_is_left_out(tmp_path, quick_session):
     c1 = r.offsets["cameras"]["cam1"]
     assert c1["clock_offset_s"] is None and "frames with two or more body markers" in c1["dropped"]
     assert r.offsets["cameras"]["cam0"]["clock_offset_s"] is not None
-    from agrumi.pipeline import track_errors
-
     pos_rmse, _, rot_rmse, _ = track_errors(load_session(dst), r)
     assert pos_rmse < 0.02 and rot_rmse < 1.0, (pos_rmse, rot_rmse)
     # with no camera left, a clear error

@@ -125,18 +125,18 @@ def _log1(R: np.ndarray) -> np.ndarray:
 
 
 # -- input checks ---------------------------------------------------------------------
-def check_imu(imu: ImuSamples, max_gap_s: float, name: str = "IMU") -> None:
-    """Stop on time going backwards or a gap the filter would integrate blindly."""
-    dt = np.diff(imu.t)
+def check_imu(t: np.ndarray, max_gap_s: float, name: str = "IMU") -> None:
+    """Stop on IMU time going backwards or a gap the filter would integrate blindly."""
+    dt = np.diff(t)
     back = np.flatnonzero(dt <= 0)
     if len(back):
         k = back[0]
         raise InputError(f"{name}: timestamps go backwards or repeat at sample {k + 1} "
-                         f"(t = {imu.t[k + 1]:.6f} s after {imu.t[k]:.6f} s); {len(back)} such samples")
+                         f"(t = {t[k + 1]:.6f} s after {t[k]:.6f} s); {len(back)} such samples")
     gaps = np.flatnonzero(dt > max_gap_s)
     if len(gaps):
         k = gaps[0]
-        raise InputError(f"{name}: a gap of {dt[k]:.3f} s from t = {imu.t[k]:.3f} s (sample {k}), longer than the "
+        raise InputError(f"{name}: a gap of {dt[k]:.3f} s from t = {t[k]:.3f} s (sample {k}), longer than the "
                          f"{max_gap_s:g} s limit; {len(gaps)} such gaps (raise --max-imu-gap to bridge them)")
 
 
@@ -193,13 +193,13 @@ def estimate_time_offset(t_gyro: np.ndarray, gyro: np.ndarray, t_a: np.ndarray, 
 
     grid = np.arange(-span_s, span_s + step_s / 2, step_s)
     score = np.full(len(grid), np.inf)
-    cover = np.array([inside(o).sum() for o in grid])
-    for k, o in enumerate(grid):
+    masks = [inside(o) for o in grid]
+    cover = np.array([m.sum() for m in masks])
+    for k, (o, m) in enumerate(zip(grid, masks)):
         # only shifts that keep nearly all the rates over the IMU: a shift that
         # keeps a few can match them by chance
         if cover[k] < max(20, 0.9 * cover.max()):
             continue
-        m = inside(o)
         r = mean_gyro(o, m) - rate[m]
         score[k] = np.mean(np.sum((r - np.median(r, axis=0)) ** 2, axis=1))
     if not np.isfinite(score).any():
@@ -369,9 +369,6 @@ class _Nominal:
     bg: np.ndarray
     g: np.ndarray
 
-    def copy(self) -> "_Nominal":
-        return _Nominal(self.p.copy(), self.v.copy(), self.R.copy(), self.ba.copy(), self.bg.copy(), self.g.copy())
-
     def plus(self, d: np.ndarray) -> "_Nominal":
         return _Nominal(self.p + d[P_], self.v + d[V_], _exp1(d[TH]) @ self.R, self.ba + d[BA], self.bg + d[BG], self.g + d[G_])
 
@@ -472,7 +469,7 @@ def fuse(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_cam
         Q[BG, BG] = I3 * (qbg * d)
         Pp = F @ P @ F.T + Q
         x, P = xn, Pp
-        xs_prior.append(x.copy())
+        xs_prior.append(x)  # states are never changed in place
         Ps_prior.append(Pp)
         Fs.append(F)
         j = kind[k]

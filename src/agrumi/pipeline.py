@@ -73,13 +73,25 @@ def run_demo(
     stages.append("localize")
     if gt and gt.rig and gt.trajectory:
         result.rig_errors, result.localize_errors = _trajectory_errors(session, rig.rig, loc)
-    from .track import METHODS, run_track
+    from .track import (
+        METHODS,
+        estimate_offsets,
+        load_track_inputs,
+        track_with,
+        write_track_outputs,
+    )
 
-    # the default method last: its files are the ones left in output/
-    for method in sorted(METHODS, key=lambda m: m == "smoother"):
-        tr = run_track(out, method=method, progress=progress)
+    # every method on the same inputs and clock offsets; the default one's files are written
+    inputs = load_track_inputs(out)
+    offsets = estimate_offsets(inputs)
+    for k, method in enumerate(METHODS):
+        progress("track", k, len(METHODS))
+        tr = track_with(inputs, offsets, method)
+        if method == "smoother":
+            tr.outputs = write_track_outputs(inputs.session, tr)
         if gt and gt.trajectory:
             result.track_errors[method] = track_errors(session, tr)
+    progress("track", len(METHODS), len(METHODS))
     stages.append("track")
     return result
 

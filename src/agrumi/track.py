@@ -55,10 +55,34 @@ class TrackResult:
     since_update: np.ndarray
     lost: np.ndarray
     offsets: dict
-    gravity: np.ndarray | None = None
+    gravity: np.ndarray | None = None  # world frame, m/s^2 (not for "markers")
+    gravity_std: np.ndarray | None = None
     accepted: int = 0
     rejected: int = 0
     outputs: list[Path] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class CameraPoses:
+    """One external camera's usable poses of the on-board camera, on its own clock."""
+
+    t: np.ndarray
+    p: np.ndarray
+    R: np.ndarray
+    cov: np.ndarray
+    n_markers: np.ndarray
+
+
+@dataclass
+class TrackInputs:
+    """What the fusion reads from a session, read once."""
+
+    session: Session
+    imu: ImuSamples  # on the IMU's clock
+    cameras: dict[str, CameraPoses]
+    T_imu_cam: np.ndarray
+    noise: NoiseModel
+    frame_times: np.ndarray  # session clock, one per on-board frame
 
 
 def load_imu(session: Session, max_gap_s: float) -> ImuSamples:
@@ -70,21 +94,36 @@ def load_imu(session: Session, max_gap_s: float) -> ImuSamples:
     path = session.path(imu_cfg.path)
     data = formats.read_imu_json(path)
     g, a = data.gyro, data.accel
-    for name, s in (("GYRO", g), ("ACCL", a)):
-        check_imu(ImuSamples(s.t_s, s.values, s.values), max_gap_s, f"{path}: {name}")
+    for name, stream in (("GYRO", g), ("ACCL", a)):
+        check_imu(stream.t_s, max_gap_s, f"{path}: {name}")
     acc = np.stack([np.interp(g.t_s, a.t_s, a.values[:, j]) for j in range(3)], axis=1)
     return ImuSamples(g.t_s, g.values, acc)
 
 
-def camera_poses(marker_poses: dict, cam: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """A camera's usable poses: times (its clock), positions, rotations,
-    covariances, marker counts. Frames without a pose, or whose single marker
-    is ambiguous, are left out."""
+def camera_poses(marker_poses: dict, cam: str) -> CameraPoses:
+    """A camera's usable poses from marker_poses.csv: frames without a pose, or
+    whose single marker is ambiguous, are left out."""
     d = marker_poses[cam]
     ok = (d["n_markers"] >= 1) & ~d["ambiguous"] & np.isfinite(d["x"])
     R = Rotation.from_quat(np.stack([d["qx"], d["qy"], d["qz"], d["qw"]], axis=1)[ok]).as_matrix()
     p = np.stack([d["x"], d["y"], d["z"]], axis=1)[ok]
-    return d["t"][ok], p, R, d["cov"][ok], d["n_markers"][ok]
+    return CameraPoses(d["t"][ok], p, R, d["cov"][ok], d["n_markers"][ok])
+
+
+def load_track_inputs(session_path: str | Path, max_imu_gap_s: float = 0.1) -> TrackInputs:
+    session = load_session(session_path)
+    mp_path = session.output / "marker_poses.csv"
+    if not mp_path.is_file():
+        raise InputError(f"{mp_path}: no marker poses (run 'agrumi localize {session.root}' first)")
+    imu_cfg = session.config.onboard.imu
+    marker_poses = formats.read_marker_poses(mp_path)
+    with VideoReader(session.path(session.config.onboard.video)) as r:
+        frame_times = np.arange(len(r.index().pts)) / r.fps  # packets only, nothing decoded
+    nz = imu_cfg.noise
+    return TrackInputs(session, load_imu(session, max_imu_gap_s), {c: camera_poses(marker_poses, c) for c in sorted(marker_poses)},
+                       imu_cfg.T_imu_cam.as_matrix(),
+                       NoiseModel(nz.gyro_noise_density, nz.accel_noise_density, nz.gyro_random_walk, nz.accel_random_walk),
+                       frame_times)
 
 
 def _rate_lag(t: np.ndarray) -> tuple[int, float]:
@@ -116,9 +155,8 @@ def _combine(estimates: list[tuple[float, float, str]]) -> tuple[float, float, s
     return o, float(1 / np.sqrt(w.sum())), "; ".join(f"{how}: {e * 1e3:.1f} +- {sd * 1e3:.1f} ms" for e, sd, how in estimates)
 
 
-def estimate_offsets(session: Session, imu: ImuSamples, marker_poses: dict, R_imu_cam: np.ndarray,
-                     span_s: float = 10.0) -> tuple[dict, ImuSamples]:
-    """All clock offsets, and the IMU moved onto the session clock.
+def estimate_offsets(inputs: TrackInputs, span_s: float = 10.0) -> dict:
+    """All clock offsets (the ``time_offsets.json`` layout, gravity aside).
 
     Each external camera's rotation against the gyro gives its clock relative
     to the IMU's (d = o_cam + o_imu) precisely. The IMU's own offset needs the
@@ -127,23 +165,27 @@ def estimate_offsets(session: Session, imu: ImuSamples, marker_poses: dict, R_im
     the gripper while the on-board camera sees the storage marker, the
     marker's fixed place gives o_cam, so o_imu = d - o_cam. These are combined
     by their inverse variances; with none, session.yaml's value stands."""
+    session, imu = inputs.session, inputs.imu
     nominal = session.config.onboard.imu.time_offset_s
-    R_ic = R_imu_cam[:3, :3]
-    rel, dropped = {}, {}
-    for cam in sorted(marker_poses):
-        t, _, R, _, n = camera_poses(marker_poses, cam)
-        multi = n >= 2  # single-marker rotations are too noisy for rates
-        if multi.sum() < MIN_RATE_FRAMES:
+    R_ic = inputs.T_imu_cam[:3, :3]
+    rel, dropped, multi = {}, {}, {}
+    for cam, c in inputs.cameras.items():
+        m = c.n_markers >= 2  # single-marker rotations are too noisy for rates
+        if m.sum() < MIN_RATE_FRAMES:
             # too few views to time this camera: its poses are left out, not trusted at a guessed time
-            dropped[cam] = (f"only {int(multi.sum())} frames with two or more body markers; {MIN_RATE_FRAMES} are "
+            dropped[cam] = (f"only {int(m.sum())} frames with two or more body markers; {MIN_RATE_FRAMES} are "
                             "needed to find its clock offset, so its poses are not used")
             continue
-        lag, dt = _rate_lag(t[multi])
-        ta, tb, w = body_rates(t[multi], R[multi], 1.5 * dt, lag)
+        multi[cam] = m
+        lag, dt = _rate_lag(c.t[m])
+        ta, tb, w = body_rates(c.t[m], c.R[m], 1.5 * dt, lag)
         rel[cam] = estimate_time_offset(imu.t, imu.gyro, ta, tb, w @ R_ic.T, span_s=span_s)  # IMU time - camera time
+    if not rel:
+        raise InputError(f"{session.output / 'marker_poses.csv'}: no camera can be timed against the IMU: "
+                         + "; ".join(f"{c}: {why}" for c, why in dropped.items()))
     sources = []
     views = storage_views(session)
-    if views is not None and len(views[0]) >= 40:
+    if views is not None and len(views[0]) >= MIN_RATE_FRAMES:
         ts, R_sc, x_cs = views
         lag, dt = _rate_lag(ts)
         ta, tb, w = body_rates(ts, R_sc, 1.5 * dt, lag)
@@ -151,11 +193,9 @@ def estimate_offsets(session: Session, imu: ImuSamples, marker_poses: dict, R_im
         if e.std_s < MAX_IMU_OFFSET_STD_S:
             sources.append((e.offset_s, e.std_s, "storage marker rotation vs gyro"))
         for cam, d in rel.items():
-            t, p, R, _, n = camera_poses(marker_poses, cam)
-            m = n >= 2
-            # o_cam is near d - nominal: search +-0.2 s around it
-            c = d.offset_s - nominal
-            oc = storage_clock_offset(ts, x_cs, t[m], p[m], R[m], (c - 0.2, c + 0.2))
+            c, m = inputs.cameras[cam], multi[cam]
+            guess = d.offset_s - nominal  # o_cam is near this: search +-0.2 s around it
+            oc = storage_clock_offset(ts, x_cs, c.t[m], c.p[m], c.R[m], (guess - 0.2, guess + 0.2))
             if oc is not None and oc.std_s < MAX_IMU_OFFSET_STD_S:
                 sources.append((d.offset_s - oc.offset_s, float(np.hypot(d.std_s, oc.std_s)), f"storage marker's place seen by {cam}"))
     if sources:
@@ -163,85 +203,79 @@ def estimate_offsets(session: Session, imu: ImuSamples, marker_poses: dict, R_im
     else:
         o_imu, std, how = nominal, None, "session.yaml's value (no usable storage-marker views: run 'agrumi segment' first)"
     offsets = {"imu": {"time_offset_s": o_imu, "std_s": std, "nominal_s": nominal, "method": how}, "cameras": {}}
-    if not rel:
-        raise InputError(f"{session.output / 'marker_poses.csv'}: no camera can be timed against the IMU: "
-                         + "; ".join(f"{c}: {why}" for c, why in dropped.items()))
     for cam, why in dropped.items():
         offsets["cameras"][cam] = {"clock_offset_s": None, "std_s": None, "dropped": why}
     for cam, d in rel.items():
         sd = float(np.hypot(d.std_s, std)) if std is not None else None
         offsets["cameras"][cam] = {"clock_offset_s": d.offset_s - o_imu, "std_s": sd, "relative_to_imu_s": d.offset_s,
                                    "relative_std_s": d.std_s, "n_rates": d.n, "rms_rad_s": d.rms_rad_s}
-    return offsets, ImuSamples(imu.t - o_imu, imu.gyro, imu.accel)
+    return offsets
 
 
-def measurements(marker_poses: dict, offsets: dict) -> PoseMeasurements:
-    """Every camera's poses on the session clock, in time order."""
+def measurements(cameras: dict[str, CameraPoses], offsets: dict) -> PoseMeasurements:
+    """Every timed camera's poses on the session clock, in time order."""
     parts = []
-    for k, cam in enumerate(sorted(marker_poses)):
-        if offsets["cameras"].get(cam, {}).get("clock_offset_s") is None:
-            continue  # a camera that could not be timed
-        t, p, R, cov, _ = camera_poses(marker_poses, cam)
-        parts.append((t + offsets["cameras"][cam]["clock_offset_s"], p, R, cov, np.full(len(t), k)))
+    for k, (cam, c) in enumerate(sorted(cameras.items())):
+        off = offsets["cameras"].get(cam, {}).get("clock_offset_s")
+        if off is not None:  # a camera that could not be timed is left out
+            parts.append((c.t + off, c.p, c.R, c.cov, np.full(len(c.t), k)))
     t = np.concatenate([x[0] for x in parts])
     o = np.argsort(t, kind="stable")
     return PoseMeasurements(t[o], *(np.concatenate([x[i] for x in parts])[o] for i in range(1, 5)))
 
 
-def run_track(session_path: str | Path, method: str = "smoother", progress: ProgressFn = no_progress,
-              max_imu_gap_s: float = 0.1) -> TrackResult:
-    """Fuse, write the trajectory files to ``output/``, and return them."""
+def track_with(inputs: TrackInputs, offsets: dict, method: str) -> TrackResult:
+    """The trajectory at every on-board frame by ``method``, given the clock offsets."""
     if method not in METHODS:
         raise InputError(f"--method: '{method}' is not one of {', '.join(METHODS)}")
-    session = load_session(session_path)
-    out = session.output
-    mp_path = out / "marker_poses.csv"
-    if not mp_path.is_file():
-        raise InputError(f"{mp_path}: no marker poses (run 'agrumi localize {session.root}' first)")
-    progress("track", 0, 3)
-    imu_cfg = session.config.onboard.imu
-    T_ic = imu_cfg.T_imu_cam.as_matrix()
-    imu = load_imu(session, max_imu_gap_s)
-    marker_poses = formats.read_marker_poses(mp_path)
-    offsets, imu_s = estimate_offsets(session, imu, marker_poses, T_ic)
-    meas = measurements(marker_poses, offsets)
-    progress("track", 1, 3)
-    with VideoReader(session.path(session.config.onboard.video)) as r:
-        n_frames, fps = len(r.index().pts), r.fps
-    t = np.arange(n_frames) / fps
-    nz = imu_cfg.noise
-    noise = NoiseModel(nz.gyro_noise_density, nz.accel_noise_density, nz.gyro_random_walk, nz.accel_random_walk)
-    T = np.tile(np.eye(4), (n_frames, 1, 1))
+    meas = measurements(inputs.cameras, offsets)
+    t = inputs.frame_times
+    n = len(t)
+    # outside the span of the marker poses nothing measured the pose: UMI's "lost"
+    lost = (t < meas.t[0]) | (t > meas.t[-1])
+    T = np.tile(np.eye(4), (n, 1, 1))
     if method == "markers":
         T[:, :3, 3], T[:, :3, :3], near = interpolate_markers(meas, t)
-        res = TrackResult(method, t, T, np.full(n_frames, np.nan), np.full(n_frames, np.nan), near, np.zeros(0, bool), offsets)
-    else:
-        f = fuse(imu_s, meas, t, T_ic, noise, FusionOptions(smooth=method == "smoother"))
-        T[:, :3, 3], T[:, :3, :3] = f.p, f.R
-        res = TrackResult(method, t, T, f.pos_std, f.rot_std_deg, f.since_update, np.zeros(0, bool), offsets,
-                          f.gravity, f.accepted, f.rejected)
-        offsets["gravity_world_m_s2"] = f.gravity.tolist()
-        offsets["gravity_std_m_s2"] = f.gravity_std.tolist()
-    # outside the span of the marker poses nothing measured the pose: UMI's "lost"
-    res.lost = (t < meas.t[0]) | (t > meas.t[-1])
+        return TrackResult(method, t, T, np.full(n, np.nan), np.full(n, np.nan), near, lost, offsets)
+    imu = inputs.imu
+    on_session = ImuSamples(imu.t - offsets["imu"]["time_offset_s"], imu.gyro, imu.accel)
+    f = fuse(on_session, meas, t, inputs.T_imu_cam, inputs.noise, FusionOptions(smooth=method == "smoother"))
+    T[:, :3, 3], T[:, :3, :3] = f.p, f.R
+    return TrackResult(method, t, T, f.pos_std, f.rot_std_deg, f.since_update, lost, offsets,
+                       f.gravity, f.gravity_std, f.accepted, f.rejected)
+
+
+def run_track(session_path: str | Path, method: str = "smoother", progress: ProgressFn = no_progress,
+              max_imu_gap_s: float = 0.1) -> TrackResult:
+    """Estimate the clock offsets, fuse, write the trajectory files to ``output/``."""
+    if method not in METHODS:
+        raise InputError(f"--method: '{method}' is not one of {', '.join(METHODS)}")
+    progress("track", 0, 3)
+    inputs = load_track_inputs(session_path, max_imu_gap_s)
+    offsets = estimate_offsets(inputs)
+    progress("track", 1, 3)
+    res = track_with(inputs, offsets, method)
     progress("track", 2, 3)
-    res.outputs = write_track_outputs(out, res, np.asarray(session.config.gripper.tcp_offset_m, float))
+    res.outputs = write_track_outputs(inputs.session, res)
     progress("track", 3, 3)
     return res
 
 
-def write_track_outputs(out: Path, res: TrackResult, tcp_offset: np.ndarray) -> list[Path]:
+def write_track_outputs(session: Session, res: TrackResult) -> list[Path]:
+    out = session.output
     p, R = res.T_world_cam[:, :3, 3], res.T_world_cam[:, :3, :3]
     q = Rotation.from_matrix(R).as_quat()
     q[q[:, 3] < 0] *= -1
+    tcp = np.asarray(session.config.gripper.tcp_offset_m, float)
     header = f"agrumi track --method {res.method}: on-board camera in the world frame, session clock"
     paths = [out / "trajectory.tum", out / "tcp_trajectory.tum", out / "camera_trajectory.csv",
              out / "trajectory_quality.csv", out / "time_offsets.json"]
     formats.write_tum(paths[0], res.t, p, q, header)
-    formats.write_tum(paths[1], res.t, p + np.einsum("nij,j->ni", R, tcp_offset), q,
+    formats.write_tum(paths[1], res.t, p + np.einsum("nij,j->ni", R, tcp), q,
                       header.replace("on-board camera", "TCP (camera frame moved by gripper.tcp_offset_m)"))
     formats.write_umi_camera_trajectory(paths[2], res.t, p, q, res.lost)
     formats.write_csv(paths[3], ["t", "pos_std_m", "rot_std_deg", "since_update_s"],
                       np.column_stack([res.t, res.pos_std, res.rot_std_deg, res.since_update]))
-    formats.write_json(paths[4], {"method": res.method, **res.offsets})
+    gravity = {} if res.gravity is None else {"gravity_world_m_s2": res.gravity.tolist(), "gravity_std_m_s2": res.gravity_std.tolist()}
+    formats.write_json(paths[4], {"method": res.method, **res.offsets, **gravity})
     return paths
