@@ -398,6 +398,10 @@ class FusionOptions:
 
     smooth: bool = True
     gate_chi2: float = GATE_CHI2_6
+    #: after this many pose measurements in a row fail the gate, the filter is
+    #: the one that is wrong (it drifted while a twist outran it): take the next
+    #: one anyway, or it would coast and reject everything after
+    gate_reset: int = 5
     init_pos_std: float = 0.05
     init_vel_std: float = 0.5
     init_rot_std: float = 0.05
@@ -435,7 +439,7 @@ def fuse(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_cam
     xs_post, Ps_post, Ps_prior, Fs, xs_prior = [x], [P], [None], [None], [None]
     last_update = -np.inf
     since = np.full(E, np.inf)
-    accepted = rejected = 0
+    accepted = rejected = run_rejected = 0
     qba, qbg = noise.accel_random_walk ** 2, noise.gyro_random_walk ** 2
     I3 = np.eye(3)
     for k in range(E):
@@ -485,15 +489,17 @@ def fuse(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_cam
             PHt = P @ H.T
             S = H @ PHt + meas.cov[j]
             Sinv_r = np.linalg.solve(S, r)
-            if r @ Sinv_r <= o.gate_chi2:
+            if r @ Sinv_r <= o.gate_chi2 or run_rejected >= o.gate_reset:
                 K = np.linalg.solve(S, PHt.T).T
                 x = x.plus(K @ r)
                 IKH = np.eye(N_STATE) - K @ H
                 P = IKH @ P @ IKH.T + K @ meas.cov[j] @ K.T  # Joseph form: stays symmetric positive
                 last_update = times[k]
                 accepted += 1
+                run_rejected = 0
             else:
                 rejected += 1
+                run_rejected += 1
         since[k] = times[k] - last_update
         xs_post.append(x)
         Ps_post.append(P)
