@@ -90,14 +90,18 @@ def _decode_range(video: Path, index, start: int, stop: int) -> int:
         return sum(1 for _ in r.frame_range(start, stop, index, gray=True, threads=1))
 
 
-def decode_only(video: Path) -> int:
+def decode_only(video: Path, one_thread: bool = False) -> int:
     """The floor under any detector that reads every frame: decoding alone, split
-    at keyframes over both cores exactly as agrumi's detection splits it."""
+    at keyframes over both cores exactly as agrumi's detection splits it (or on
+    one thread: what the two cores add to decoding)."""
     import multiprocessing as mp
     import os
     from concurrent.futures import ProcessPoolExecutor
 
     workers = len(os.sched_getaffinity(0))
+    if one_thread:
+        with VideoReader(video) as r:
+            return sum(1 for _ in r.frames(gray=True, threads=1))
     with VideoReader(video) as r:
         index = r.index()
         if len(index.chunks(workers)) == 1:  # one GOP: FFmpeg's own threads, as agrumi does then
@@ -132,18 +136,19 @@ def main() -> None:
         videos.append(("upscaled", upscaled(videos[0][1], Path(tmp) / "v2k7.mp4", a.frames_2k7)))
         print(f"# segment detection benchmark ({len(__import__('os').sched_getaffinity(0))} cores, OpenCV {cv2.__version__}), median of {a.repeat}\n")
         print("| video | frames | UMI baseline (s) | agrumi (s) | speed-up | baseline frames/s | agrumi frames/s | finger detections kept "
-              "| max corner diff (px) | decoding alone, both cores (s) | ceiling: baseline / decoding |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
+              "| max corner diff (px) | decoding alone, both cores (s) | ceiling: baseline / decoding | decoding alone, one thread (s) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
         for name, video in videos:
             tb, base = timed(lambda v=video: umi_baseline(s, v, ids), a.repeat)
             to, ours = timed(lambda v=video: detect_video(s, v, ids, "x", noop).tag_dicts, a.repeat)
             td, nd = timed(lambda v=video: decode_only(v), a.repeat)
-            assert nd == len(base), (nd, len(base))
+            t1, n1 = timed(lambda v=video: decode_only(v, one_thread=True), a.repeat)
+            assert nd == n1 == len(base), (nd, n1, len(base))
             kept, cdiff = compare(base, ours, fingers)
             n = len(base)
             with VideoReader(video) as r:
                 res = f"{r.width}x{r.height}"
-            print(f"| {name} {res} | {n} | {tb:.2f} | {to:.2f} | {tb / to:.2f}x | {n / tb:.1f} | {n / to:.1f} | {kept:.2%} | {cdiff:.3f} | {td:.2f} | {tb / td:.2f}x |")
+            print(f"| {name} {res} | {n} | {tb:.2f} | {to:.2f} | {tb / to:.2f}x | {n / tb:.1f} | {n / to:.1f} | {kept:.2%} | {cdiff:.3f} | {td:.2f} | {tb / td:.2f}x | {t1:.2f} |")
             sys.stdout.flush()
         accuracy(root)
 
