@@ -91,6 +91,11 @@ def main() -> None:
         tilt = np.degrees(np.arccos(-g_true[2] / np.linalg.norm(g_true)))
         print(f"\ngravity: {np.round(g, 3).tolist()} m/s^2, truth {np.round(g_true, 3).tolist()}, error "
               f"{np.linalg.norm(g - g_true):.3f} m/s^2 (world z is {tilt:.1f} deg from vertical)")
+        b = np.loadtxt(root / "groundtruth/imu_biases.csv", delimiter=",", skiprows=1)
+        for name, cols, unit in (("gyro_rad_s", slice(1, 4), "rad/s"), ("accel_m_s2", slice(4, 7), "m/s^2")):
+            true = np.median(b[:, cols], axis=0)
+            print(f"IMU {name.split('_')[0]} bias (median): {np.round(r.imu_bias[name], 5).tolist()} {unit}, truth "
+                  f"{np.round(true, 5).tolist()}, error {np.linalg.norm(np.asarray(r.imu_bias[name]) - true):.5f}")
 
         inputs = load_track_inputs(root)
         known = {"imu": {"time_offset_s": imu["time_offset_s"]}, "cameras": {c: {"clock_offset_s": o} for c, o in cams.items()}}

@@ -99,6 +99,9 @@ def test_fusion_with_the_true_offsets(quick_session):
     assert e_ek[0] <= 0.0045, e_ek
     assert e_mk[0] >= 2 * e_sm[0] and e_mk[2] >= 2 * e_sm[2], (e_mk, e_sm)
     assert np.linalg.norm(sm.gravity - truth["gravity_world_m_s2"]) < 0.1, sm.gravity
+    # the gyro bias (3 mrad/s on y in this session, so zero would fail) to 1.5 mrad/s
+    b = np.loadtxt(quick_session / "groundtruth/imu_biases.csv", delimiter=",", skiprows=1)
+    assert np.linalg.norm(np.asarray(sm.imu_bias["gyro_rad_s"]) - np.median(b[:, 1:4], axis=0)) < 1.5e-3, sm.imu_bias
     assert sm.accepted > 300 and sm.rejected < sm.accepted / 3
 
 

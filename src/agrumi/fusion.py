@@ -73,7 +73,6 @@ class FusedTrajectory:
     t: np.ndarray
     p: np.ndarray  # (K,3) camera position in the world
     R: np.ndarray  # (K,3,3) camera rotation
-    v: np.ndarray  # (K,3) IMU velocity
     bias_accel: np.ndarray  # (K,3)
     bias_gyro: np.ndarray  # (K,3)
     gravity: np.ndarray  # (3,) at the end (filter) or smoothed
@@ -512,14 +511,14 @@ def fuse(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_cam
     qk = np.flatnonzero(kind < 0)
     qi = -1 - kind[qk]
     K = len(t_query)
-    out_p, out_R, out_v = np.zeros((K, 3)), np.zeros((K, 3, 3)), np.zeros((K, 3))
+    out_p, out_R = np.zeros((K, 3)), np.zeros((K, 3, 3))
     out_ba, out_bg = np.zeros((K, 3)), np.zeros((K, 3))
     pstd, rstd, snc = np.zeros(K), np.zeros(K), np.zeros(K)
     for k, i in zip(qk, qi):
         s, Pk = xs[k + 1], Ps[k + 1]
         out_R[i] = s.R @ R_ic
         out_p[i] = s.p + s.R @ t_ic
-        out_v[i], out_ba[i], out_bg[i] = s.v, s.ba, s.bg
+        out_ba[i], out_bg[i] = s.ba, s.bg
         # the camera's position covariance includes the lever arm's share of rotation
         Jp = np.zeros((3, N_STATE))
         Jp[:, P_] = I3
@@ -529,7 +528,7 @@ def fuse(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_cam
         snc[i] = since[k]
     last = xs[-1] if not options.smooth else xs[1]
     Pl = Ps[-1] if not options.smooth else Ps[1]
-    return FusedTrajectory(np.asarray(t_query, float), out_p, out_R, out_v, out_ba, out_bg, last.g.copy(),
+    return FusedTrajectory(np.asarray(t_query, float), out_p, out_R, out_ba, out_bg, last.g.copy(),
                            np.sqrt(np.diag(Pl)[G_]), pstd, rstd, snc, accepted, rejected)
 
 

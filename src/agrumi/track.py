@@ -57,6 +57,8 @@ class TrackResult:
     offsets: dict
     gravity: np.ndarray | None = None  # world frame, m/s^2 (not for "markers")
     gravity_std: np.ndarray | None = None
+    #: the IMU biases, medians over the session: {"gyro_rad_s": [3], "accel_m_s2": [3]}
+    imu_bias: dict | None = None
     accepted: int = 0
     rejected: int = 0
     outputs: list[Path] = field(default_factory=list)
@@ -241,8 +243,9 @@ def track_with(inputs: TrackInputs, offsets: dict, method: str) -> TrackResult:
     on_session = ImuSamples(imu.t - offsets["imu"]["time_offset_s"], imu.gyro, imu.accel)
     f = fuse(on_session, meas, t, inputs.T_imu_cam, inputs.noise, FusionOptions(smooth=method == "smoother"))
     T[:, :3, 3], T[:, :3, :3] = f.p, f.R
+    bias = {"gyro_rad_s": np.median(f.bias_gyro, axis=0).tolist(), "accel_m_s2": np.median(f.bias_accel, axis=0).tolist()}
     return TrackResult(method, t, T, f.pos_std, f.rot_std_deg, f.since_update, lost, offsets,
-                       f.gravity, f.gravity_std, f.accepted, f.rejected)
+                       f.gravity, f.gravity_std, bias, f.accepted, f.rejected)
 
 
 def run_track(session_path: str | Path, method: str = "smoother", progress: ProgressFn = no_progress,
@@ -276,6 +279,7 @@ def write_track_outputs(session: Session, res: TrackResult) -> list[Path]:
     formats.write_umi_camera_trajectory(paths[2], res.t, p, q, res.lost)
     formats.write_csv(paths[3], ["t", "pos_std_m", "rot_std_deg", "since_update_s"],
                       np.column_stack([res.t, res.pos_std, res.rot_std_deg, res.since_update]))
-    gravity = {} if res.gravity is None else {"gravity_world_m_s2": res.gravity.tolist(), "gravity_std_m_s2": res.gravity_std.tolist()}
+    gravity = {} if res.gravity is None else {"gravity_world_m_s2": res.gravity.tolist(), "gravity_std_m_s2": res.gravity_std.tolist(),
+                                              "imu_bias": res.imu_bias}
     formats.write_json(paths[4], {"method": res.method, **res.offsets, **gravity})
     return paths
