@@ -25,6 +25,7 @@ from agrumi.fusion import (
     check_imu,
     check_overlap,
     estimate_time_offset,
+    interpolate_markers,
 )
 from agrumi.pipeline import track_errors
 from agrumi.track import load_track_inputs, run_track, track_with
@@ -219,3 +220,15 @@ def test_a_camera_too_rarely_seen_to_time_is_left_out(tmp_path, quick_session):
     (dst / "output/marker_poses.csv").write_text("\n".join([lines[0]] + cam1[:30]) + "\n")
     with pytest.raises(InputError, match="no camera can be timed against the IMU: cam1: only"):
         run_track(dst)
+
+
+def test_marker_baseline_keeps_the_better_of_two_poses_at_one_instant():
+    """Two cameras at the same instant: the baseline interpolates through the pose
+    with the smaller covariance, not whichever came first."""
+    R = np.tile(np.eye(3), (4, 1, 1))
+    p = np.array([[0, 0, 0], [5, 0, 0], [1, 0, 0], [2, 0, 0]], float)
+    cov = np.stack([np.eye(6), 9 * np.eye(6), np.eye(6), np.eye(6)])
+    meas = PoseMeasurements(np.array([0.0, 1.0, 1.0, 2.0]), p, R, cov, np.array([0, 0, 1, 0]))
+    P, _, near = interpolate_markers(meas, np.array([0.5, 1.0, 1.5]))
+    np.testing.assert_allclose(P[:, 0], [0.5, 1.0, 1.5])
+    np.testing.assert_allclose(near, [0.5, 0.0, 0.5])

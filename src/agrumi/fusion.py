@@ -553,7 +553,10 @@ def interpolate_markers(meas: PoseMeasurements, t_query: np.ndarray) -> tuple[np
     R and the time to the nearest measurement."""
     from scipy.spatial.transform import Slerp
 
-    t, keep = np.unique(meas.t, return_index=True)
+    # by time, then by covariance trace: np.unique keeps the first of each instant
+    order = np.lexsort((np.trace(meas.cov, axis1=1, axis2=2), meas.t))
+    t, first = np.unique(meas.t[order], return_index=True)
+    keep = order[first]
     p, R = meas.p[keep], meas.R[keep]
     tq = np.clip(t_query, t[0], t[-1])
     P = np.stack([np.interp(tq, t, p[:, j]) for j in range(3)], axis=1)
