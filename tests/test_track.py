@@ -73,12 +73,15 @@ def test_track_recovers_the_clock_offsets(demo_result):
     assert abs(off["imu"]["nominal_s"] - truth["time_offset_s"]) > 0.02
 
 
-def test_smoother_beats_the_filter_and_the_markers(demo_result):
+def test_smoother_beats_the_filter_rl_and_the_markers(demo_result):
     """World-frame errors, no alignment (quick preset): the smoother within 10 mm
-    and 0.8 deg RMSE, and better than interpolated marker poses in both."""
+    and 0.8 deg RMSE, and better than interpolated marker poses in both; the
+    smoother and the ESKF both better than rl and the markers in position."""
     e = demo_result.track_errors
-    assert set(e) == {"smoother", "eskf", "markers"}
-    sm, ek, mk = e["smoother"], e["eskf"], e["markers"]
+    assert set(e) == {"smoother", "eskf", "rl", "markers"}
+    sm, ek, rl, mk = e["smoother"], e["eskf"], e["rl"], e["markers"]
+    # the issue: both beat robot_localization's EKF and the markers
+    assert max(sm[0], ek[0]) < min(rl[0], mk[0]), e
     assert sm[0] < 0.010 and sm[2] < 0.8, sm
     assert sm[0] < mk[0] and sm[2] < mk[2] / 4, (sm, mk)
     assert sm[0] < ek[0] and sm[2] <= ek[2], (sm, ek)
@@ -173,7 +176,7 @@ def test_cli_track(demo_result):
     assert r.exit_code == 0, r.output
     assert r.output == ""
     r = CliRunner().invoke(app, ["track", str(demo_result.session), "--method", "kalman", "--quiet"])
-    assert r.exit_code != 0 and "--method: 'kalman' is not one of smoother, eskf, markers" in r.output
+    assert r.exit_code != 0 and "--method: 'kalman' is not one of smoother, eskf, rl, markers" in r.output
 
 
 def test_bad_imu_and_poses_are_clear_errors(tmp_path, quick_session):
@@ -181,7 +184,7 @@ def test_bad_imu_and_poses_are_clear_errors(tmp_path, quick_session):
     z = np.zeros((100, 3))
     back = t.copy()
     back[50] = back[48]
-    with pytest.raises(InputError, match=r"IMU: timestamps go backwards or repeat at sample 50 \(t = 0.240000 s"):
+    with pytest.raises(InputError, match=r"IMU: timestamps go backwards or repeat at sample 50 \(from 0\) \(t = 0.240000 s"):
         check_imu(back, 0.1)
     gap = t.copy()
     gap[60:] += 0.5

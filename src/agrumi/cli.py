@@ -191,7 +191,7 @@ def localize(
 @app.command()
 def track(
     session: Path = typer.Argument(..., help="Session folder (or its session.yaml)."),
-    method: str = typer.Option("smoother", help="smoother (ESKF + RTS, the default), eskf (forward only) or markers (interpolated marker poses)."),
+    method: str = typer.Option("smoother", help="smoother (ESKF + RTS, the default), eskf (forward only), rl (robot_localization's EKF, the paper's method) or markers (interpolated marker poses)."),
     max_imu_gap: float = typer.Option(0.1, help="Longest IMU gap (s) accepted; a longer one is an error."),
     quiet: bool = QuietOpt,
 ) -> None:
@@ -216,6 +216,65 @@ def track(
         out.print(f"Gravity in the world frame {np.round(r.gravity, 3).tolist()} m/s^2; pose measurements used {r.accepted}, "
                   f"gated out {r.rejected}")
     out.print(f"{len(r.t)} frames, {int(r.lost.sum())} outside the marker poses' span (lost). Wrote " + ", ".join(str(x.name) for x in r.outputs))
+
+
+def _pose7(text: str, option: str) -> np.ndarray:
+    """'x,y,z,qx,qy,qz,qw' as a 4x4 transform."""
+    from .geometry import transform_from_pose
+
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 7:
+        raise AgrumiError(f"{option}: expected 7 comma-separated numbers x,y,z,qx,qy,qz,qw, got '{text}'")
+    q = np.asarray(v[3:])
+    if abs(np.linalg.norm(q) - 1) > 1e-3:
+        raise AgrumiError(f"{option}: the quaternion qx,qy,qz,qw has norm {np.linalg.norm(q):.6g}, expected 1")
+    return transform_from_pose(np.asarray(v[:3]), q / np.linalg.norm(q))
+
+
+@app.command()
+def fuse(
+    imu: Path = typer.Option(..., help="IMU: a CSV with t,wx,wy,wz,ax,ay,az (s, rad/s, m/s^2) or an imu_data.json."),
+    poses: Path = typer.Option(..., help="Poses: a CSV with t,x,y,z,qx,qy,qz,qw (+ std_* or cov_ij columns) or a TUM file."),
+    output: Path = typer.Option(..., "--output", "-o", help="Fused poses of the measured body (TUM)."),
+    method: str = typer.Option("smoother", help="smoother, eskf, rl or markers (as in 'agrumi track')."),
+    imu_extrinsic: Optional[str] = typer.Option(None, help="The IMU's pose in the body frame: x,y,z,qx,qy,qz,qw (default identity)."),
+    time_offset: float = typer.Option(0.0, help="IMU time minus pose time (s); with --estimate-time-offset, the starting guess."),
+    estimate_time_offset: bool = typer.Option(False, "--estimate-time-offset", help="Find the offset from the gyro against the poses' rotation."),
+    offset_search: float = typer.Option(1.0, help="With --estimate-time-offset: search +- this many seconds around --time-offset."),
+    gyro_noise: Optional[float] = typer.Option(None, help="Gyro noise density (rad/s/sqrt(Hz)); default UMI's GoPro value, 1.5e-3."),
+    accel_noise: Optional[float] = typer.Option(None, help="Accelerometer noise density (m/s^2/sqrt(Hz)); default 1.7e-2."),
+    gyro_walk: Optional[float] = typer.Option(None, help="Gyro bias random walk (rad/s^2/sqrt(Hz)); default 5e-5."),
+    accel_walk: Optional[float] = typer.Option(None, help="Accelerometer bias random walk (m/s^3/sqrt(Hz)); default 5.5e-3."),
+    pos_std: float = typer.Option(0.002, help="Position std (m) of poses without covariance columns."),
+    rot_std: float = typer.Option(0.2, help="Rotation std (deg) of poses without covariance columns."),
+    rate: Optional[float] = typer.Option(None, help="Output at this rate (Hz) over the poses' span instead of at the pose timestamps."),
+    max_imu_gap: float = typer.Option(0.1, help="Longest IMU gap (s) accepted; a longer one is an error."),
+    quality: Optional[Path] = typer.Option(None, help="Also write t,pos_std_m,rot_std_deg,since_update_s to this CSV."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Fuse any IMU with any 6-DoF pose source (the fusion of 'agrumi track', for your own data)."""
+    from .track import noise_model, run_fuse
+
+    try:
+        T_body_imu = _pose7(imu_extrinsic, "--imu-extrinsic") if imu_extrinsic else None
+        noise = noise_model(gyro_noise_density=gyro_noise, accel_noise_density=accel_noise, gyro_random_walk=gyro_walk,
+                            accel_random_walk=accel_walk)
+    except AgrumiError as e:
+        _fail(e)
+    r = _run(quiet, run_fuse, imu, poses, output, method=method, T_body_imu=T_body_imu, time_offset_s=time_offset,
+             estimate_offset=estimate_time_offset, offset_search_s=offset_search, noise=noise, rate_hz=rate,
+             max_imu_gap_s=max_imu_gap, pos_std_m=pos_std, rot_std_deg=rot_std, quality_path=quality)
+    if quiet:
+        return
+    sd = f" +- {r.time_offset_std_s * 1e3:.2f} ms (estimated)" if r.time_offset_std_s is not None else " (given)"
+    out.print(f"{r.n_poses} poses, {r.n_imu} IMU samples; IMU time - pose time {r.time_offset_s * 1e3:.2f} ms{sd}")
+    f = r.fused
+    if f.gravity is not None:
+        out.print(f"Gravity in the poses' frame {np.round(f.gravity, 3).tolist()} m/s^2; poses used {f.accepted}, gated out {f.rejected}")
+    out.print(f"Wrote {len(r.t)} poses to " + ", ".join(str(p) for p in r.outputs))
 
 
 @app.command()

@@ -345,6 +345,99 @@ def read_csv(path: str | Path, required: list[str]) -> dict[str, np.ndarray]:
     return {name: a[:, i] for i, name in enumerate(header)}
 
 
+# -- agrumi fuse's inputs: any IMU, any pose source ------------------------------------------
+IMU_CSV_COLUMNS = ["t", "wx", "wy", "wz", "ax", "ay", "az"]
+POSE_CSV_COLUMNS = ["t", "x", "y", "z", "qx", "qy", "qz", "qw"]
+#: optional pose uncertainty: standard deviations (m, rad) over [position, world rotation vector] ...
+POSE_STD_COLUMNS = ["std_x", "std_y", "std_z", "std_rx", "std_ry", "std_rz"]
+#: ... or the 21 upper-triangle entries of the 6x6 covariance, cov_ij with i <= j
+POSE_COV_COLUMNS = [f"cov_{i}{j}" for i in range(6) for j in range(i, 6)]
+#: a quaternion further than this from unit norm is an error, not rounding
+QUAT_NORM_TOL = 1e-3
+
+
+def _numeric_table(path: Path, header: list[str], rows: list[tuple[int, list[str]]]) -> np.ndarray:
+    out = np.empty((len(rows), len(header)))
+    for k, (line, r) in enumerate(rows):
+        try:
+            out[k] = [float(v) for v in r]
+        except ValueError:
+            bad = next(name for name, v in zip(header, r) if not _is_float(v))
+            raise FormatError(f"{path}: line {line}: field '{bad}' is not a number") from None
+    return out
+
+
+def _is_float(v: str) -> bool:
+    try:
+        float(v)
+        return True
+    except ValueError:
+        return False
+
+
+def read_imu_csv(path: str | Path) -> ImuData:
+    """An IMU CSV with the header ``t,wx,wy,wz,ax,ay,az`` (s, rad/s, m/s^2), gyro
+    and accelerometer sampled together."""
+    path = Path(path)
+    rows = _csv_rows(path, IMU_CSV_COLUMNS, "the header " + ",".join(IMU_CSV_COLUMNS))
+    if not rows:
+        raise FormatError(f"{path}: no IMU samples")
+    a = _numeric_table(path, IMU_CSV_COLUMNS, rows)
+    return ImuData(accel=ImuStream(a[:, 0].copy(), a[:, 4:7].copy()), gyro=ImuStream(a[:, 0].copy(), a[:, 1:4].copy()))
+
+
+def check_unit_quaternions(path: Path, q: np.ndarray, first_line: int | np.ndarray = 1) -> np.ndarray:
+    """Quaternions normalised, or an error naming the first one that is not unit."""
+    n = np.linalg.norm(q, axis=1)
+    bad = np.flatnonzero(~(np.abs(n - 1) <= QUAT_NORM_TOL))
+    if len(bad):
+        k = bad[0]
+        line = first_line[k] if isinstance(first_line, np.ndarray) else first_line + k
+        raise FormatError(f"{path}: line {line}: quaternion (qx,qy,qz,qw) has norm {n[k]:.6g}, expected 1 "
+                          f"(within {QUAT_NORM_TOL:g}); {len(bad)} such poses")
+    return q / n[:, None]
+
+
+def read_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Poses of a body in some world frame: a CSV with the header
+    ``t,x,y,z,qx,qy,qz,qw`` and optionally POSE_STD_COLUMNS or
+    POSE_COV_COLUMNS after it, or a TUM file. (t, xyz, unit quat_xyzw, (N,6,6)
+    covariance over [position, world rotation vector] or None)."""
+    path = Path(path)
+    first = _read_text(path).split("\n", 1)[0].strip()
+    if not first.startswith("t,"):
+        t, xyz, q = read_tum(path)
+        lines = np.array([i for i, line in enumerate(_read_text(path).splitlines(), 1)
+                          if line.strip() and not line.strip().startswith("#")])
+        return t, xyz, check_unit_quaternions(path, q, lines), None
+    header = first.split(",")
+    for extra, what in (([], ""), (POSE_STD_COLUMNS, " + std"), (POSE_COV_COLUMNS, " + cov")):
+        if header == POSE_CSV_COLUMNS + extra:
+            break
+    else:
+        raise FormatError(f"{path}: line 1: expected the header {','.join(POSE_CSV_COLUMNS)}, optionally followed by "
+                          f"{','.join(POSE_STD_COLUMNS)} or the 21 columns cov_00..cov_55 (i <= j); got {first}")
+    rows = _csv_rows(path, header, "")
+    if not rows:
+        raise FormatError(f"{path}: no poses")
+    a = _numeric_table(path, header, rows)
+    q = check_unit_quaternions(path, a[:, 4:8], 2)
+    cov = None
+    if extra is POSE_STD_COLUMNS:
+        cov = np.zeros((len(a), 6, 6))
+        cov[:, np.arange(6), np.arange(6)] = a[:, 8:14] ** 2
+    elif extra is POSE_COV_COLUMNS:
+        cov = np.zeros((len(a), 6, 6))
+        iu = np.triu_indices(6)
+        cov[:, iu[0], iu[1]] = a[:, 8:29]
+        cov[:, iu[1], iu[0]] = a[:, 8:29]
+    if cov is not None:
+        ok = np.all(np.linalg.eigvalsh(cov) > 0, axis=1)
+        if not ok.all():
+            raise FormatError(f"{path}: line {2 + int(np.flatnonzero(~ok)[0])}: the pose covariance is not positive definite")
+    return a[:, 0], a[:, 1:4], q, cov
+
+
 # -- UMI's tag_detection.pkl -----------------------------------------------------------
 def write_tag_detection_pkl(path: str | Path, frames: list[dict]) -> None:
     """UMI's ``tag_detection.pkl``: a list with one dict per frame,

@@ -130,7 +130,7 @@ def check_imu(t: np.ndarray, max_gap_s: float, name: str = "IMU") -> None:
     back = np.flatnonzero(dt <= 0)
     if len(back):
         k = back[0]
-        raise InputError(f"{name}: timestamps go backwards or repeat at sample {k + 1} "
+        raise InputError(f"{name}: timestamps go backwards or repeat at sample {k + 1} (from 0) "
                          f"(t = {t[k + 1]:.6f} s after {t[k]:.6f} s); {len(back)} such samples")
     gaps = np.flatnonzero(dt > max_gap_s)
     if len(gaps):

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import formats
-from .config import Session, load_session
+from .config import ImuNoise, Session, load_session
 from .errors import InputError
 from .fusion import (
     FusionOptions,
@@ -33,10 +33,11 @@ from .fusion import (
     interpolate_markers,
     storage_clock_offset,
 )
+from .fusion_rl import fuse_rl
 from .progress import ProgressFn, no_progress
 from .video import VideoReader
 
-METHODS = ("smoother", "eskf", "markers")
+METHODS = ("smoother", "eskf", "rl", "markers")
 #: rates from rotations this long apart average the pose noise down (s)
 RATE_WINDOW_S = 0.1
 #: an IMU offset estimate worse than this is not trusted over session.yaml's (s)
@@ -93,13 +94,7 @@ def load_imu(session: Session, max_gap_s: float) -> ImuSamples:
     if imu_cfg.source != "json":
         raise InputError(f"{session.root / 'session.yaml'}: onboard.imu.source '{imu_cfg.source}' is not readable yet; "
                          "expected 'json' (an imu_data.json)")
-    path = session.path(imu_cfg.path)
-    data = formats.read_imu_json(path)
-    g, a = data.gyro, data.accel
-    for name, stream in (("GYRO", g), ("ACCL", a)):
-        check_imu(stream.t_s, max_gap_s, f"{path}: {name}")
-    acc = np.stack([np.interp(g.t_s, a.t_s, a.values[:, j]) for j in range(3)], axis=1)
-    return ImuSamples(g.t_s, g.values, acc)
+    return read_imu_any(session.path(imu_cfg.path), max_gap_s)
 
 
 def camera_poses(marker_poses: dict, cam: str) -> CameraPoses:
@@ -226,26 +221,53 @@ def measurements(cameras: dict[str, CameraPoses], offsets: dict) -> PoseMeasurem
     return PoseMeasurements(t[o], *(np.concatenate([x[i] for x in parts])[o] for i in range(1, 5)))
 
 
-def track_with(inputs: TrackInputs, offsets: dict, method: str) -> TrackResult:
-    """The trajectory at every on-board frame by ``method``, given the clock offsets."""
+@dataclass
+class Fused:
+    """What a method gives at the query instants."""
+
+    p: np.ndarray
+    R: np.ndarray
+    pos_std: np.ndarray
+    rot_std_deg: np.ndarray
+    since_update: np.ndarray
+    gravity: np.ndarray | None = None
+    gravity_std: np.ndarray | None = None
+    imu_bias: dict | None = None
+    accepted: int = 0
+    rejected: int = 0
+
+
+def fuse_with(method: str, imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_body: np.ndarray,
+              noise: NoiseModel) -> Fused:
+    """The measured body's pose at ``t_query`` by ``method``; the IMU on the poses' clock."""
     if method not in METHODS:
         raise InputError(f"--method: '{method}' is not one of {', '.join(METHODS)}")
+    n = len(t_query)
+    if method == "markers":
+        p, R, near = interpolate_markers(meas, t_query)
+        return Fused(p, R, np.full(n, np.nan), np.full(n, np.nan), near)
+    if method == "rl":
+        f = fuse_rl(imu, meas, t_query, T_imu_body, noise)
+        # no bias states, and the first gravity estimate stays fixed: no uncertainty to report
+        return Fused(f.p, f.R, f.pos_std, f.rot_std_deg, f.since_update, f.gravity, None, None, f.accepted, f.rejected)
+    f = fuse(imu, meas, t_query, T_imu_body, noise, FusionOptions(smooth=method == "smoother"))
+    bias = {"gyro_rad_s": np.median(f.bias_gyro, axis=0).tolist(), "accel_m_s2": np.median(f.bias_accel, axis=0).tolist()}
+    return Fused(f.p, f.R, f.pos_std, f.rot_std_deg, f.since_update, f.gravity, f.gravity_std, bias, f.accepted, f.rejected)
+
+
+def track_with(inputs: TrackInputs, offsets: dict, method: str) -> TrackResult:
+    """The trajectory at every on-board frame by ``method``, given the clock offsets."""
     meas = measurements(inputs.cameras, offsets)
     t = inputs.frame_times
-    n = len(t)
     # outside the span of the marker poses nothing measured the pose: UMI's "lost"
     lost = (t < meas.t[0]) | (t > meas.t[-1])
-    T = np.tile(np.eye(4), (n, 1, 1))
-    if method == "markers":
-        T[:, :3, 3], T[:, :3, :3], near = interpolate_markers(meas, t)
-        return TrackResult(method, t, T, np.full(n, np.nan), np.full(n, np.nan), near, lost, offsets)
     imu = inputs.imu
     on_session = ImuSamples(imu.t - offsets["imu"]["time_offset_s"], imu.gyro, imu.accel)
-    f = fuse(on_session, meas, t, inputs.T_imu_cam, inputs.noise, FusionOptions(smooth=method == "smoother"))
+    f = fuse_with(method, on_session, meas, t, inputs.T_imu_cam, inputs.noise)
+    T = np.tile(np.eye(4), (len(t), 1, 1))
     T[:, :3, 3], T[:, :3, :3] = f.p, f.R
-    bias = {"gyro_rad_s": np.median(f.bias_gyro, axis=0).tolist(), "accel_m_s2": np.median(f.bias_accel, axis=0).tolist()}
     return TrackResult(method, t, T, f.pos_std, f.rot_std_deg, f.since_update, lost, offsets,
-                       f.gravity, f.gravity_std, bias, f.accepted, f.rejected)
+                       f.gravity, f.gravity_std, f.imu_bias, f.accepted, f.rejected)
 
 
 def run_track(session_path: str | Path, method: str = "smoother", progress: ProgressFn = no_progress,
@@ -279,7 +301,106 @@ def write_track_outputs(session: Session, res: TrackResult) -> list[Path]:
     formats.write_umi_camera_trajectory(paths[2], res.t, p, q, res.lost)
     formats.write_csv(paths[3], ["t", "pos_std_m", "rot_std_deg", "since_update_s"],
                       np.column_stack([res.t, res.pos_std, res.rot_std_deg, res.since_update]))
-    gravity = {} if res.gravity is None else {"gravity_world_m_s2": res.gravity.tolist(), "gravity_std_m_s2": res.gravity_std.tolist(),
+    gravity = {} if res.gravity is None else {"gravity_world_m_s2": res.gravity.tolist(),
+                                              "gravity_std_m_s2": None if res.gravity_std is None else res.gravity_std.tolist(),
                                               "imu_bias": res.imu_bias}
     formats.write_json(paths[4], {"method": res.method, **res.offsets, **gravity})
     return paths
+
+
+# -- agrumi fuse: any IMU with any pose source ---------------------------------------------
+@dataclass
+class FuseResult:
+    method: str
+    t: np.ndarray
+    fused: Fused
+    time_offset_s: float  # IMU time - pose time
+    time_offset_std_s: float | None
+    n_imu: int
+    n_poses: int
+    outputs: list[Path] = field(default_factory=list)
+
+
+def noise_model(**given: float | None) -> NoiseModel:
+    """session.yaml's IMU noise densities (UMI's GoPro values) with any given ones
+    instead; a non-positive one is an error."""
+    from pydantic import ValidationError
+
+    try:
+        d = ImuNoise(**{k: v for k, v in given.items() if v is not None})
+    except ValidationError as e:
+        x = e.errors()[0]
+        raise InputError(f"IMU noise '{x['loc'][0]}': {x['msg']}, got {x.get('input')}") from None
+    return NoiseModel(d.gyro_noise_density, d.accel_noise_density, d.gyro_random_walk, d.accel_random_walk)
+
+
+def read_imu_any(path: Path, max_gap_s: float) -> ImuSamples:
+    """``imu_data.json`` (accelerometer resampled at the gyro's instants) or an IMU CSV."""
+    data = formats.read_imu_json(path) if path.suffix.lower() == ".json" else formats.read_imu_csv(path)
+    g, a = data.gyro, data.accel
+    for name, stream in (("GYRO", g), ("ACCL", a)):
+        check_imu(stream.t_s, max_gap_s, f"{path}: {name}")
+    acc = np.stack([np.interp(g.t_s, a.t_s, a.values[:, j]) for j in range(3)], axis=1)
+    return ImuSamples(g.t_s, g.values, acc)
+
+
+def run_fuse(imu_path: str | Path, poses_path: str | Path, out_path: str | Path, *, method: str = "smoother",
+             T_body_imu: np.ndarray | None = None, time_offset_s: float = 0.0, estimate_offset: bool = False,
+             offset_search_s: float = 1.0, noise: NoiseModel | None = None, rate_hz: float | None = None,
+             max_imu_gap_s: float = 0.1, pos_std_m: float = 0.002, rot_std_deg: float = 0.2,
+             quality_path: str | Path | None = None, progress: ProgressFn = no_progress) -> FuseResult:
+    """Fuse an IMU with 6-DoF poses of a body it is rigidly mounted on, and write
+    the body's poses (TUM) at the pose timestamps or at ``rate_hz``.
+
+    ``T_body_imu`` is the IMU's pose in the body frame; ``time_offset_s`` is IMU
+    time minus pose time (the starting guess when ``estimate_offset``). Poses
+    without covariance columns get ``pos_std_m`` and ``rot_std_deg``."""
+    imu_path, poses_path, out_path = Path(imu_path), Path(poses_path), Path(out_path)
+    for p in (out_path, Path(quality_path) if quality_path else None):
+        if p is not None and p.resolve() in (imu_path.resolve(), poses_path.resolve()):
+            raise InputError(f"{p}: the output would overwrite an input; choose another path")
+    if method not in METHODS:
+        raise InputError(f"--method: '{method}' is not one of {', '.join(METHODS)}")
+    if rate_hz is not None and not rate_hz > 0:
+        raise InputError(f"--rate: expected a positive rate in Hz, got {rate_hz}")
+    noise = noise or noise_model()
+    progress("fuse", 0, 3)
+    imu = read_imu_any(imu_path, max_imu_gap_s)
+    t, xyz, q, cov = formats.read_pose_file(poses_path)
+    if np.any(np.diff(t) < 0):
+        k = int(np.flatnonzero(np.diff(t) < 0)[0])
+        raise InputError(f"{poses_path}: pose timestamps go backwards at pose {k + 1} (t = {t[k + 1]:.6f} s after {t[k]:.6f} s)")
+    if cov is None:
+        cov = np.tile(np.diag([pos_std_m ** 2] * 3 + [np.radians(rot_std_deg) ** 2] * 3), (len(t), 1, 1))
+    R = Rotation.from_quat(q).as_matrix()
+    T_imu_body = np.linalg.inv(T_body_imu) if T_body_imu is not None else np.eye(4)
+    offset, std = float(time_offset_s), None
+    if estimate_offset:
+        lag, dt = _rate_lag(t)
+        ta, tb, w = body_rates(t, R, 1.5 * dt, lag)
+        if len(ta) < MIN_RATE_FRAMES:
+            raise InputError(f"{poses_path}: only {len(ta)} pose pairs {RATE_WINDOW_S:g} s apart; {MIN_RATE_FRAMES} are "
+                             "needed to estimate the time offset (give --time-offset instead)")
+        e = estimate_time_offset(imu.t - offset, imu.gyro, ta, tb, w @ T_imu_body[:3, :3].T, span_s=offset_search_s)
+        offset, std = offset + e.offset_s, e.std_s
+    progress("fuse", 1, 3)
+    meas = PoseMeasurements(t, xyz, R, cov, np.zeros(len(t), int))
+    on_poses = ImuSamples(imu.t - offset, imu.gyro, imu.accel)
+    if rate_hz is None:
+        tq = np.unique(t)
+    else:
+        tq = t[0] + np.arange(int(np.floor((t[-1] - t[0]) * rate_hz)) + 1) / rate_hz
+    f = fuse_with(method, on_poses, meas, tq, T_imu_body, noise)
+    progress("fuse", 2, 3)
+    res = FuseResult(method, tq, f, offset, std, len(imu.t), len(t))
+    qo = Rotation.from_matrix(f.R).as_quat()
+    qo[qo[:, 3] < 0] *= -1
+    formats.write_tum(out_path, tq, f.p, qo, f"agrumi fuse --method {method}: {poses_path.name} with {imu_path.name}; "
+                      f"IMU time - pose time = {offset:.6f} s")
+    res.outputs.append(out_path)
+    if quality_path:
+        formats.write_csv(quality_path, ["t", "pos_std_m", "rot_std_deg", "since_update_s"],
+                          np.column_stack([tq, f.pos_std, f.rot_std_deg, f.since_update]))
+        res.outputs.append(Path(quality_path))
+    progress("fuse", 3, 3)
+    return res

@@ -1,0 +1,289 @@
+"""robot_localization's EKF, reimplemented to reproduce the paper's method and
+to compare against (pure math on arrays).
+
+This follows ``src/ekf.cpp`` and ``src/filter_base.cpp`` of
+cra-ros-pkg/robot_localization (the ROS 2 branch) line for line where it
+matters, flaws included, because the point is to measure what they cost:
+
+- the 15-dim state [x y z, roll pitch yaw, vx vy vz (body), vroll vpitch vyaw
+  (body), ax ay az (body)], Euler angles that are singular at pitch +-90 deg;
+- the constant-acceleration transfer function and its Jacobian (``Ekf::predict``),
+  with no omega x v term and no IMU biases, and the covariance grown by
+  ``Q * dt`` with robot_localization's default process noise;
+- each measurement predicted to, then corrected (``FilterBase::processMeasurement``),
+  with H selecting the measured members, angle innovations wrapped, the
+  Mahalanobis gate in sigmas (``checkMahalanobisThreshold``: reject when the
+  squared distance reaches n_sigmas^2, whatever the dimension) and the Joseph form;
+- the filter initialised from its first measurement, the other members at the
+  default 1e-9 variance;
+- the IMU used as a measurement: the gyro as the body rates, the accelerometer
+  as the body acceleration after ``prepareAcceleration`` removes gravity with
+  the filter's current orientation (the GoPro has no orientation output).
+
+robot_localization assumes gravity along -z of its world frame. agrumi's world
+is a tag's frame, tilted, so the filter runs in a level frame made from
+``fusion.initial_gravity``, as a careful ROS user would set up with a static
+transform: this favours ``rl``, it does not handicap it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .fusion import (
+    FusedTrajectory,
+    ImuSamples,
+    NoiseModel,
+    PoseMeasurements,
+    check_overlap,
+    initial_gravity,
+)
+from .geometry import skew
+from .imu import GRAVITY_M_S2, noise_std_discrete
+
+N_RL = 15
+X_, RPY, V_, W_, A_ = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
+#: FilterBase::reset()'s process noise (per second; the filter adds Q * dt)
+DEFAULT_Q_DIAG = (0.05, 0.05, 0.06, 0.03, 0.03, 0.06, 0.025, 0.025, 0.04, 0.01, 0.01, 0.02, 0.01, 0.01, 0.015)
+_POSE_IDX = np.arange(0, 6)
+_TWIST_IDX = np.arange(9, 12)
+_ACC_IDX = np.arange(12, 15)
+
+
+@dataclass(frozen=True)
+class RlOptions:
+    """robot_localization's parameters that matter here. Rejection thresholds
+    are in sigmas (its ``*_rejection_threshold``; its default is no gate). The
+    pose gate defaults to the square root of the ESKF's chi-square gate, so
+    both filters reject the same outliers on the first step."""
+
+    process_noise_diag: tuple[float, ...] = DEFAULT_Q_DIAG
+    initial_covariance: float = 1e-9
+    pose_rejection_sigmas: float = 4.74
+    twist_rejection_sigmas: float = np.inf
+    accel_rejection_sigmas: float = np.inf
+    gravity_m_s2: float = GRAVITY_M_S2
+    #: not in robot_localization: add the -omega x v term its body-frame velocity
+    #: lacks, to measure what that flaw costs (docs/benchmarks.md)
+    omega_cross_v: bool = False
+
+
+def rpy_of(R: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw of R = Rz(yaw) Ry(pitch) Rx(roll) (tf2's setRPY), (N,3)."""
+    return Rotation.from_matrix(R).as_euler("xyz")
+
+
+def rot_of(rpy: np.ndarray) -> np.ndarray:
+    return Rotation.from_euler("xyz", rpy).as_matrix()
+
+
+def euler_rate_matrix(rpy: np.ndarray) -> np.ndarray:
+    """E with world angular velocity = E @ d(rpy)/dt: a small world-frame
+    rotation dtheta changes rpy by E^-1 dtheta (singular at pitch +-90 deg)."""
+    _, p, y = rpy
+    cp, sp, cy, sy = np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.array([[cy * cp, -sy, 0.0], [sy * cp, cy, 0.0], [-sp, 0.0, 1.0]])
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def level_rotation(g_world: np.ndarray) -> np.ndarray:
+    """R_L_W: the smallest rotation that takes the world's gravity to -z."""
+    R, _ = Rotation.align_vectors([[0.0, 0.0, -1.0]], [g_world / np.linalg.norm(g_world)])
+    return R.as_matrix()
+
+
+def pose_measurements_rl(meas: PoseMeasurements, T_imu_cam: np.ndarray, R_lw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The camera poses as robot_localization pose messages of the IMU (base_link)
+    in the level frame: (M,6) [x y z roll pitch yaw] and (M,6,6) covariances,
+    first-order from [p_cam, world rotation vector]."""
+    T_ci = np.linalg.inv(T_imu_cam)
+    R_wi = meas.R @ T_ci[:3, :3]
+    lever = np.einsum("nij,j->ni", meas.R, T_ci[:3, 3])  # R_W_cam t_cam_imu
+    p_l = (meas.p + lever) @ R_lw.T
+    rpy = rpy_of(R_lw @ R_wi)
+    z = np.concatenate([p_l, rpy], axis=1)
+    cov = np.empty((len(z), 6, 6))
+    for k in range(len(z)):
+        J = np.zeros((6, 6))
+        J[0:3, 0:3] = R_lw
+        J[0:3, 3:6] = -R_lw @ skew(lever[k])
+        J[3:6, 3:6] = np.linalg.solve(euler_rate_matrix(rpy[k]), R_lw)
+        cov[k] = J @ meas.cov[k] @ J.T
+    return z, cov
+
+
+class RlEkf:
+    """``Ekf`` with ``FilterBase::processMeasurement``: one filter, stepped by
+    measurements in time order."""
+
+    def __init__(self, options: RlOptions):
+        self.o = options
+        self.x = np.zeros(N_RL)
+        self.P = np.eye(N_RL) * options.initial_covariance
+        self.Q = np.diag(options.process_noise_diag)
+        self.t: float | None = None
+        self.accepted = self.rejected = 0
+
+    # -- Ekf::predict ----------------------------------------------------------------
+    def transfer(self, x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The transfer function and its Jacobian at state x."""
+        r, p, y = x[3], x[4], x[5]
+        vx, vy, vz, vp, vyaw = x[6], x[7], x[8], x[10], x[11]
+        ax, ay, az = x[12], x[13], x[14]
+        sp, cp = np.sin(p), np.cos(p)
+        cpi = 1.0 / cp
+        tp = sp * cpi
+        sr, cr, sy, cy = np.sin(r), np.cos(r), np.sin(y), np.cos(y)
+        F = np.eye(N_RL)
+        Rb = np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                       [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                       [-sp, cp * sr, cp * cr]])
+        F[X_, V_] = Rb * dt
+        F[X_, A_] = 0.5 * Rb * dt * dt
+        F[3, 9], F[3, 10], F[3, 11] = dt, sr * tp * dt, cr * tp * dt
+        F[4, 10], F[4, 11] = cr * dt, -sr * dt
+        F[5, 10], F[5, 11] = sr * cpi * dt, cr * cpi * dt
+        F[V_, A_] = np.eye(3) * dt
+        h = 0.5 * dt * dt
+        v, a = np.array([vx, vy, vz]), np.array([ax, ay, az])
+        # the partial derivatives of ekf.cpp, written as d(Rb)/d(angle) @ (v dt + a dt^2 / 2)
+        u = v * dt + a * h
+        dR_dr = np.array([[0.0, cy * sp * cr + sy * sr, -cy * sp * sr + sy * cr],
+                          [0.0, sy * sp * cr - cy * sr, -sy * sp * sr - cy * cr],
+                          [0.0, cp * cr, -cp * sr]])
+        dR_dp = np.array([[-cy * sp, cy * cp * sr, cy * cp * cr],
+                          [-sy * sp, sy * cp * sr, sy * cp * cr],
+                          [-cp, -sp * sr, -sp * cr]])
+        dR_dy = np.array([[-sy * cp, -sy * sp * sr - cy * cr, -sy * sp * cr + cy * sr],
+                          [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                          [0.0, 0.0, 0.0]])
+        J = F.copy()
+        J[X_, 3], J[X_, 4], J[X_, 5] = dR_dr @ u, dR_dp @ u, dR_dy @ u
+        J[3, 3] = 1.0 + (cr * tp * vp - sr * tp * vyaw) * dt
+        J[3, 4] = (cpi * cpi * sr * vp + cpi * cpi * cr * vyaw) * dt
+        J[4, 3] = (-sr * vp - cr * vyaw) * dt
+        J[5, 3] = (cr * cpi * vp - sr * cpi * vyaw) * dt
+        J[5, 4] = (sr * tp * cpi * vp + cr * tp * cpi * vyaw) * dt
+        if self.o.omega_cross_v:
+            # v += -(w x v) dt: linear in v for a given w, so it goes into F; J also has d/dw
+            F[V_, V_] -= skew(x[W_]) * dt
+            J[V_, V_] = F[V_, V_]
+            J[V_, W_] = skew(v) * dt
+        return F, J
+
+    def predict(self, t: float) -> None:
+        dt = t - self.t
+        if dt > 0:  # "only want to carry out a prediction if it's forward in time"
+            F, J = self.transfer(self.x, dt)
+            self.x = F @ self.x
+            self.x[RPY] = _wrap(self.x[RPY])
+            self.P = J @ self.P @ J.T + dt * self.Q
+            self.t = t
+
+    def predicted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """State and covariance at t without changing the filter (an output instant)."""
+        dt = t - self.t
+        if dt <= 0:
+            return self.x, self.P
+        F, J = self.transfer(self.x, dt)
+        x = F @ self.x
+        x[RPY] = _wrap(x[RPY])
+        return x, J @ self.P @ J.T + dt * self.Q
+
+    # -- Ekf::correct ----------------------------------------------------------------
+    def correct(self, idx: np.ndarray, z: np.ndarray, R: np.ndarray, sigmas: float) -> bool:
+        R = R.copy()
+        d = np.diag_indices(len(idx))
+        R[d] = np.maximum(np.abs(R[d]), 1e-9)  # negative -> absolute; tiny -> 1e-9, as correct() does
+        PHt = self.P[:, idx]
+        S_inv = np.linalg.inv(PHt[idx] + R)
+        K = PHt @ S_inv
+        innov = z - self.x[idx]
+        ang = (idx >= 3) & (idx < 6)
+        innov[ang] = _wrap(innov[ang])
+        if innov @ S_inv @ innov >= sigmas * sigmas:
+            return False
+        self.x = self.x + K @ innov
+        G = np.eye(N_RL)
+        G[:, idx] -= K
+        self.P = G @ self.P @ G.T + K @ R @ K.T
+        self.x[RPY] = _wrap(self.x[RPY])
+        return True
+
+    def process(self, t: float, idx: np.ndarray, z: np.ndarray, R: np.ndarray, sigmas: float) -> bool:
+        """``FilterBase::processMeasurement``: the first measurement initialises
+        the members it measures (state and covariance)."""
+        if self.t is None:
+            self.x[idx] = z
+            self.P[np.ix_(idx, idx)] = R
+            self.t = t
+            return True
+        self.predict(t)
+        return self.correct(idx, z, R, sigmas)
+
+
+def fuse_rl(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_cam: np.ndarray, noise: NoiseModel,
+            options: RlOptions = RlOptions()) -> FusedTrajectory:
+    """robot_localization's EKF over the poses and the IMU; the camera pose at
+    ``t_query``. The filter starts at the first pose (before it, the IMU alone
+    cannot place the gripper), as it does when the pose topic comes first."""
+    check_overlap(imu, meas)
+    R_ic = T_imu_cam[:3, :3]
+    g_w = initial_gravity(imu, meas, R_ic)
+    R_lw = level_rotation(g_w)
+    zp, Rp = pose_measurements_rl(meas, T_imu_cam, R_lw)
+    rate = 1.0 / float(np.median(np.diff(imu.t)))
+    # the IMU message's covariances: the white noise per sample
+    Rg = np.eye(3) * noise_std_discrete(noise.gyro_noise_density, rate) ** 2
+    Ra = np.eye(3) * noise_std_discrete(noise.accel_noise_density, rate) ** 2
+    m_imu = imu.t >= meas.t[0]
+    # events in time order: poses (kind 0), IMU samples (kind 1), queries (kind 2)
+    times = np.concatenate([meas.t, imu.t[m_imu], t_query])
+    kind = np.concatenate([np.zeros(len(meas.t), int), np.ones(int(m_imu.sum()), int), np.full(len(t_query), 2)])
+    index = np.concatenate([np.arange(len(meas.t)), np.flatnonzero(m_imu), np.arange(len(t_query))])
+    order = np.lexsort((kind, times))
+    f = RlEkf(options)
+    o = options
+    K = len(t_query)
+    xs, Ps = np.zeros((K, N_RL)), np.zeros((K, N_RL, N_RL))
+    since = np.full(K, np.inf)
+    last_pose = -np.inf
+    gz = np.array([0.0, 0.0, o.gravity_m_s2])
+    for e in order:
+        t, k, i = times[e], kind[e], index[e]
+        if k == 0:
+            if f.process(t, _POSE_IDX, zp[i], Rp[i], o.pose_rejection_sigmas):
+                f.accepted += 1
+                last_pose = t
+            else:
+                f.rejected += 1
+        elif k == 1:
+            # twist first, then acceleration: separate measurements of one message;
+            # gravity comes off with the orientation the filter holds now
+            acc = imu.accel[i] - rot_of(f.x[RPY]).T @ gz
+            f.process(t, _TWIST_IDX, imu.gyro[i], Rg, o.twist_rejection_sigmas)
+            f.process(t, _ACC_IDX, acc, Ra, o.accel_rejection_sigmas)
+        elif f.t is None:
+            xs[i], Ps[i] = f.x, f.P  # before the first pose: nothing known
+        else:
+            xs[i], Ps[i] = f.predicted(t)
+            since[i] = t - last_pose
+    # back to the world frame and the camera
+    R_wl = R_lw.T
+    R_wi = R_wl @ rot_of(xs[:, RPY])
+    p_w = xs[:, X_] @ R_wl.T
+    out_R = R_wi @ R_ic
+    out_p = p_w + np.einsum("nij,j->ni", R_wi, T_imu_cam[:3, 3])
+    pos_std = np.sqrt(np.linalg.eigvalsh(Ps[:, X_, X_])[:, -1])
+    E = np.stack([euler_rate_matrix(r) for r in xs[:, RPY]])
+    rot_cov = E @ Ps[:, RPY, RPY] @ np.swapaxes(E, 1, 2)
+    rot_std = np.degrees(np.sqrt(np.linalg.eigvalsh(rot_cov)[:, -1]))
+    zeros = np.zeros((K, 3))
+    return FusedTrajectory(np.asarray(t_query, float), out_p, out_R, zeros, zeros.copy(), g_w, np.zeros(3),
+                           pos_std, rot_std, since, f.accepted, f.rejected)
