@@ -238,3 +238,33 @@ def test_every_external_camera_is_tied_into_the_rig(n_cameras):
                 todo.append(b)
     assert reach == set(names), seen
     assert all(any(seen[(a, b)] for b in names if b != a) for a in names), seen
+
+
+def test_a_blackout_leaves_no_marker_to_detect():
+    """The occlusion preset's blind windows: frames inside them show no body
+    marker and no tag, frames outside do (a merely dimmed scene would still
+    show them, and the fusion would never have to bridge anything)."""
+    from agrumi.markers import aruco_detector, detect_aruco
+    from agrumi.sim import scene as sc
+    from agrumi.sim.external import ExternalRenderer
+    from agrumi.sim.motion import generate_motion
+    from agrumi.sim.presets import PRESETS, get_preset
+
+    assert (PRESETS["occlusion"].blackout_s, PRESETS["occlusion"].blackout_period_s) == (1.0, 5.0)
+    p = get_preset("quick")
+    rng = np.random.default_rng(0)
+    scene = sc.build_scene(rng, p.n_tasks, p.external_size, p.n_external)
+    motion = generate_motion(rng, scene, p)
+    det = aruco_detector("DICT_4X4_50")
+    tags = apriltag_detector()
+    for rig in scene.rigs:
+        blind = ExternalRenderer(rig, scene, motion, 0.0, 0, [(-1.0, 100.0)], p.external_fps)
+        seen = ExternalRenderer(rig, scene, motion, 0.0, 0, [], p.external_fps)
+        counts = []
+        for r in (blind, seen):
+            n = 0
+            for i in range(0, 360, 30):
+                g = cv2.cvtColor(r.render(i), cv2.COLOR_RGB2GRAY)
+                n += len(detect_aruco(det, g)) + len(tags.detect(g))
+            counts.append(n)
+        assert counts[0] == 0 and counts[1] >= 10, (rig.name, counts)

@@ -82,7 +82,7 @@ def main(version: Optional[bool] = typer.Option(None, "--version", callback=_ver
 @app.command()
 def simulate(
     out_dir: Path = typer.Argument(..., help="Folder to write the session into."),
-    preset: str = typer.Option("quick", help="quick (tests, ~15 s) or paper (the paper's experiment)."),
+    preset: str = typer.Option("quick", help="quick (tests, ~15 s), paper (the paper's experiment) or occlusion (paper, every external camera blind 1 s in every 5 s)."),
     seed: int = typer.Option(0, help="Random seed: the same seed gives the same session."),
     tasks: Optional[int] = typer.Option(None, help="Number of apples to harvest (default: the preset's)."),
     cameras: Optional[int] = typer.Option(None, help="Number of external cameras (default 2, at most 4)."),

@@ -232,6 +232,9 @@ class ExternalRenderer:
         alpha = cv2.warpAffine(self.foliage_alpha, M, size).astype(np.float32) * np.float32(1 / 255)
         img = cv2.blendLinear(img.astype(np.float32), fol, 1.0 - alpha, alpha)
         if any(a <= t < b for a, b in self.blackouts):
-            img = img * np.float32(0.08) + np.float32(25.0)  # something right in front of the lens
+            # a hand or a leaf right in front of the lens: far out of focus, so
+            # nothing of the scene survives, only a dim smooth shading (a dimmed
+            # scene would still show the markers to the detector)
+            img = cv2.GaussianBlur(img, (0, 0), 40) * np.float32(0.15) + np.float32(20.0)
         img *= np.float32(brightness(np.array([t]), self.phases)[0])
         return add_sensor_noise(img, np.random.default_rng([self.seed, 11 + self.rig.tag_id, index]))

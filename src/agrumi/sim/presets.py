@@ -35,6 +35,9 @@ PRESETS: dict[str, Preset] = {
     # The paper's experiment: 3 apples; on-board 960x720 at 60 fps (UMI's SLAM
     # resolution), externals 1280x720 at 30 fps.
     "paper": Preset("paper", 3, (960, 720), 60.0, (1280, 720), 30.0),
+    # The paper's session with every external camera blind for 1 s in every 5 s
+    # (something in front of the lenses): what the fusion must bridge.
+    "occlusion": Preset("occlusion", 3, (960, 720), 60.0, (1280, 720), 30.0, blackout_s=1.0, blackout_period_s=5.0),
 }
 
 

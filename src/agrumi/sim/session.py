@@ -245,7 +245,8 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
                       header="on-board camera pose in the world frame (tag under cam0), session clock\nt x y z qx qy qz qw")
     formats.write_csv(root / "groundtruth/gripper_width.csv", ["t", "width_m"], np.column_stack([t_frames, motion.width(t_frames)]))
     events = ground_truth_events(motion, scene, p.onboard_fps)
-    formats.write_json(root / "groundtruth/events.json", {"fps": p.onboard_fps, "tasks": events})
+    formats.write_json(root / "groundtruth/events.json", {"fps": p.onboard_fps, "tasks": events,
+                                                          "blackouts_s": [list(b) for b in blackouts]})
     formats.write_json(
         root / "groundtruth/rig.json",
         {"cameras": {r.name: {"T_world_cam": T_W_S @ r.T_S_cam, "clock_offset": clock_offsets[r.name]} for r in scene.rigs}},
