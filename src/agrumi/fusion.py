@@ -18,13 +18,14 @@ a Rauch-Tung-Striebel backward pass over the same events.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.spatial.transform import Rotation
 
 from .errors import InputError
-from .geometry import skew
 from .imu import GRAVITY_M_S2
 
 #: state blocks of the 18-dim error state
@@ -103,24 +104,54 @@ def _skew_n(v: np.ndarray) -> np.ndarray:
     return S
 
 
-def _exp1(phi: np.ndarray) -> np.ndarray:
-    """Rodrigues for one vector: scipy's per-call overhead is 20x this in a loop."""
+# compiled one-vector versions for the kernels below
+@njit(cache=True)
+def _skew3(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@njit(cache=True)
+def _mm3(a, b):
+    """3x3 @ 3x3 by hand: for matrices this small a BLAS call costs 20x the arithmetic."""
+    c = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            c[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+    return c
+
+
+@njit(cache=True)
+def _mv3(a, v):
+    return np.array([a[0, 0] * v[0] + a[0, 1] * v[1] + a[0, 2] * v[2],
+                     a[1, 0] * v[0] + a[1, 1] * v[1] + a[1, 2] * v[2],
+                     a[2, 0] * v[0] + a[2, 1] * v[1] + a[2, 2] * v[2]])
+
+
+@njit(cache=True)
+def _exp3(phi):
     a = np.sqrt(phi @ phi)
-    K = skew(phi)
+    K = _skew3(phi)
     if a < 1e-9:
         return np.eye(3) + K
-    return np.eye(3) + (np.sin(a) / a) * K + ((1 - np.cos(a)) / (a * a)) * (K @ K)
+    return np.eye(3) + (np.sin(a) / a) * K + ((1 - np.cos(a)) / (a * a)) * _mm3(K, K)
 
 
-def _log1(R: np.ndarray) -> np.ndarray:
-    c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
+@njit(cache=True)
+def _log3(R):
+    c = min(max((R[0, 0] + R[1, 1] + R[2, 2] - 1) / 2, -1.0), 1.0)
     a = np.arccos(c)
     w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     if a < 1e-7:
         return w / 2
-    if a > np.pi - 1e-4:
-        return Rotation.from_matrix(R).as_rotvec()
-    return w * (a / (2 * np.sin(a)))
+    if a < np.pi - 1e-4:
+        return w * (a / (2 * np.sin(a)))
+    # near pi: the axis from the symmetric part, its sign from w
+    B = (R + np.eye(3)) / 2
+    k = np.argmax(np.diag(B))
+    axis = B[:, k] / np.sqrt(max(B[k, k], 1e-300))
+    if axis @ w < 0:
+        axis = -axis
+    return axis * a
 
 
 # -- input checks ---------------------------------------------------------------------
@@ -303,7 +334,7 @@ def preintegrate(imu: ImuSamples, t_events: np.ndarray, bg0: np.ndarray, ba0: np
     """Pre-integrated IMU between consecutive ``t_events`` (E+1 times -> E intervals).
 
     The IMU is cut at every event; each piece uses the linearly interpolated
-    sample at its middle. All intervals advance together, one piece at a time."""
+    sample at its middle."""
     cuts = np.union1d(imu.t[(imu.t > t_events[0]) & (imu.t < t_events[-1])], t_events)
     mid = (cuts[:-1] + cuts[1:]) / 2
     h = np.diff(cuts)
@@ -311,68 +342,52 @@ def preintegrate(imu: ImuSamples, t_events: np.ndarray, bg0: np.ndarray, ba0: np
     a = np.stack([np.interp(mid, imu.t, imu.accel[:, j]) for j in range(3)], axis=1) - ba0
     seg = np.searchsorted(t_events, mid, side="right") - 1  # interval of each piece
     E = len(t_events) - 1
-    first = np.searchsorted(seg, np.arange(E))
-    count = np.bincount(seg, minlength=E)
-    dR = np.tile(np.eye(3), (E, 1, 1))
-    dv, dp = np.zeros((E, 3)), np.zeros((E, 3))
-    dR_dbg = np.zeros((E, 3, 3))
-    dv_dba, dv_dbg, dp_dba, dp_dbg = (np.zeros((E, 3, 3)) for _ in range(4))
-    cov = np.zeros((E, 9, 9))
-    qg = noise.gyro_noise_density ** 2
-    qa = noise.accel_noise_density ** 2
+    out = _Preint(np.diff(t_events), np.tile(np.eye(3), (E, 1, 1)), np.zeros((E, 3)), np.zeros((E, 3)),
+                  *(np.zeros((E, 3, 3)) for _ in range(5)), np.zeros((E, 9, 9)))
+    _preintegrate_pieces(seg, h, w, a, noise.gyro_noise_density ** 2, noise.accel_noise_density ** 2, out.dR, out.dv,
+                         out.dp, out.dR_dbg, out.dv_dba, out.dv_dbg, out.dp_dba, out.dp_dbg, out.cov)
+    return out
+
+
+@njit(cache=True)
+def _preintegrate_pieces(seg, h, w, a, qg, qa, dR, dv, dp, dR_dbg, dv_dba, dv_dbg, dp_dba, dp_dbg, cov):
+    """Forster's recursion over the pieces in time order, restarting at each
+    interval, into the given arrays (dR identity, the rest zero)."""
     I3 = np.eye(3)
-    for j in range(int(count.max()) if E else 0):
-        e = np.flatnonzero(count > j)
-        k = first[e] + j
-        hk, wk, ak = h[k], w[k], a[k]
-        Rk = dR[e]
-        Ra = np.einsum("nij,nj->ni", Rk, ak)
-        Rax = Rk @ _skew_n(ak)
-        dRk = so3_exp(wk * hk[:, None])
-        Jr = I3 - 0.5 * _skew_n(wk * hk[:, None])
-        h1, h2 = hk[:, None, None], (0.5 * hk * hk)[:, None, None]
+    A = np.eye(9)
+    for k in range(len(h)):
+        e, hk, h2 = seg[k], h[k], 0.5 * h[k] * h[k]
+        Rk = dR[e].copy()
+        Ra = _mv3(Rk, a[k])
+        Rax = _mm3(Rk, _skew3(a[k]))
+        dRk = _exp3(w[k] * hk)
+        Jr = I3 - 0.5 * _skew3(w[k] * hk)
         # noise propagation, state [dphi, dv, dp] (Forster eq. 62)
-        A = np.tile(np.eye(9), (len(e), 1, 1))
-        A[:, 0:3, 0:3] = np.swapaxes(dRk, 1, 2)
-        A[:, 3:6, 0:3] = -Rax * h1
-        A[:, 6:9, 0:3] = -Rax * h2
-        A[:, 6:9, 3:6] = I3 * h1
-        Bg = np.zeros((len(e), 9, 3))
-        Bg[:, 0:3] = Jr * h1
-        Ba = np.zeros((len(e), 9, 3))
-        Ba[:, 3:6] = Rk * h1
-        Ba[:, 6:9] = Rk * h2
-        # white noise of density q over a piece of length h: covariance q / h on the rate
-        cov[e] = (A @ cov[e] @ np.swapaxes(A, 1, 2)
-                  + (qg / hk)[:, None, None] * Bg @ np.swapaxes(Bg, 1, 2)
-                  + (qa / hk)[:, None, None] * Ba @ np.swapaxes(Ba, 1, 2))
+        A[0:3, 0:3] = dRk.T
+        A[3:6, 0:3] = -Rax * hk
+        A[6:9, 0:3] = -Rax * h2
+        A[6:9, 3:6] = I3 * hk
+        C = A @ cov[e] @ A.T
+        # white noise of density q over a piece of length h: covariance q / h on
+        # the rate, through B_g = [Jr h; 0; 0] and B_a = [0; Rk h; Rk h^2/2]
+        # (Rk Rk^T = I, so B_a B_a^T needs no product)
+        C[0:3, 0:3] += (qg * hk) * _mm3(Jr, Jr.T)
+        for i in range(3):
+            C[3 + i, 3 + i] += qa * hk
+            C[3 + i, 6 + i] += qa * h2
+            C[6 + i, 3 + i] += qa * h2
+            C[6 + i, 6 + i] += qa * h2 * h2 / hk
+        cov[e] = C
         # bias Jacobians (Forster, appendix B)
-        dp_dba[e] += dv_dba[e] * h1 - Rk * h2
-        dp_dbg[e] += dv_dbg[e] * h1 - Rax @ dR_dbg[e] * h2
-        dv_dba[e] -= Rk * h1
-        dv_dbg[e] -= Rax @ dR_dbg[e] * h1
-        dR_dbg[e] = np.swapaxes(dRk, 1, 2) @ dR_dbg[e] - Jr * h1
-        dp[e] += dv[e] * hk[:, None] + 0.5 * Ra * (hk * hk)[:, None]
-        dv[e] += Ra * hk[:, None]
-        dR[e] = Rk @ dRk
-    return _Preint(np.diff(t_events), dR, dv, dp, dR_dbg, dv_dba, dv_dbg, dp_dba, dp_dbg, cov)
-
-
-# -- the filter and smoother -------------------------------------------------------------
-@dataclass
-class _Nominal:
-    p: np.ndarray
-    v: np.ndarray
-    R: np.ndarray
-    ba: np.ndarray
-    bg: np.ndarray
-    g: np.ndarray
-
-    def plus(self, d: np.ndarray) -> "_Nominal":
-        return _Nominal(self.p + d[P_], self.v + d[V_], _exp1(d[TH]) @ self.R, self.ba + d[BA], self.bg + d[BG], self.g + d[G_])
-
-    def minus(self, o: "_Nominal") -> np.ndarray:
-        return np.concatenate([self.p - o.p, self.v - o.v, _log1(self.R @ o.R.T), self.ba - o.ba, self.bg - o.bg, self.g - o.g])
+        RaxJ = _mm3(Rax, dR_dbg[e])
+        dp_dba[e] += dv_dba[e] * hk - Rk * h2
+        dp_dbg[e] += dv_dbg[e] * hk - RaxJ * h2
+        dv_dba[e] -= Rk * hk
+        dv_dbg[e] -= RaxJ * hk
+        dR_dbg[e] = _mm3(dRk.T, dR_dbg[e]) - Jr * hk
+        dp[e] += dv[e] * hk + Ra * h2
+        dv[e] += Ra * hk
+        dR[e] = _mm3(Rk, dRk)
 
 
 def initial_gravity(imu: ImuSamples, meas: PoseMeasurements, R_imu_cam: np.ndarray) -> np.ndarray:
@@ -409,141 +424,222 @@ class FusionOptions:
     init_g_std: float = 0.3
 
 
+# -- the filter and smoother: compiled kernels over preallocated arrays -----------------------
+# A step costs about 50k flops on 18x18 matrices; in plain numpy the per-call
+# overhead made it 250 us and a 10-minute session took 20 s. Compiled with
+# numba (cache=True: once per install), it meets >= 200x real time.
+# Nominal state rows: [p 0:3, v 3:6, b_a 6:9, b_g 9:12, g 12:15] plus R (3,3);
+# error state: [p, v, theta, b_a, b_g, g] (P_, V_, TH, BA, BG, G_).
+
+
+@njit(cache=True)
+def _transition(x, R, d, dR0, dv0, dp0, dR_dbg, dv_dba, dv_dbg, dp_dba, dp_dbg, pcov, qba, qbg):
+    """One step: the prior nominal state (x, R), the error-state transition F and
+    its noise Q, from the posterior (x, R) and the interval's pre-integration."""
+    ba, bg, g = x[6:9], x[9:12], x[12:15]
+    # bias-corrected pre-integration (first order about the pre-integration's zero bias)
+    dR = _mm3(dR0, _exp3(_mv3(dR_dbg, bg)))
+    dv = dv0 + _mv3(dv_dba, ba) + _mv3(dv_dbg, bg)
+    dp = dp0 + _mv3(dp_dba, ba) + _mv3(dp_dbg, bg)
+    Rdp, Rdv = _mv3(R, dp), _mv3(R, dv)
+    xn = x.copy()
+    xn[0:3] = x[0:3] + x[3:6] * d + 0.5 * g * d * d + Rdp
+    xn[3:6] = x[3:6] + g * d + Rdv
+    Rn = _mm3(R, dR)
+    F = np.eye(18)
+    I3 = np.eye(3)
+    F[0:3, 3:6] = I3 * d
+    F[0:3, 6:9] = -_skew3(Rdp)
+    F[0:3, 9:12] = _mm3(R, dp_dba)
+    F[0:3, 12:15] = _mm3(R, dp_dbg)
+    F[0:3, 15:18] = I3 * (0.5 * d * d)
+    F[3:6, 6:9] = -_skew3(Rdv)
+    F[3:6, 9:12] = _mm3(R, dv_dba)
+    F[3:6, 12:15] = _mm3(R, dv_dbg)
+    F[3:6, 15:18] = I3 * d
+    F[6:9, 12:15] = _mm3(Rn, dR_dbg)
+    # pre-integration noise into the world frame: [dphi (at j), dv, dp] -> [p, v, theta]
+    T = np.zeros((9, 9))
+    T[0:3, 6:9] = R
+    T[3:6, 3:6] = R
+    T[6:9, 0:3] = Rn
+    Q = np.zeros((18, 18))
+    Q[0:9, 0:9] = T @ pcov @ T.T
+    Q[9:12, 9:12] = I3 * (qba * d)
+    Q[12:15, 12:15] = I3 * (qbg * d)
+    return xn, Rn, F, Q
+
+
+@njit(cache=True)
+def _eskf_forward(times, kind, dts, dR, dv, dp, dR_dbg, dv_dba, dv_dbg, dp_dba, dp_dbg, pcov,
+                  mp, mR, mcov, R_ic, t_ic, x0, R0, P0, qba, qbg, gate, gate_reset,
+                  Xpost, Rpost, Ppost, Xprior, Rprior, since):
+    """The filter over the events; kind[k] >= 0 is a pose measurement's index.
+    Fills the posteriors, the prior nominal states (index k + 1 is event k; 0
+    the initial state) and the time since the last update; returns (accepted,
+    rejected). The prior covariances are not kept: the smoother recomputes
+    them, which costs less than the memory."""
+    E = len(times)
+    x, R, P = x0.copy(), R0.copy(), P0.copy()
+    Xpost[0], Rpost[0], Ppost[0] = x, R, P
+    Xprior[0], Rprior[0] = x, R
+    H = np.zeros((6, 18))
+    H[0:3, 0:3] = np.eye(3)
+    H[3:6, 6:9] = np.eye(3)
+    I18 = np.eye(18)
+    last = -np.inf
+    accepted = rejected = run = 0
+    for k in range(E):
+        x, R, F, Q = _transition(x, R, dts[k], dR[k], dv[k], dp[k], dR_dbg[k], dv_dba[k], dv_dbg[k], dp_dba[k],
+                                 dp_dbg[k], pcov[k], qba, qbg)
+        P = F @ P @ F.T + Q
+        Xprior[k + 1], Rprior[k + 1] = x, R
+        j = kind[k]
+        if j >= 0:
+            # pose measurement of the camera: T_world_cam = T_world_imu T_imu_cam
+            lever = _mv3(R, t_ic)
+            r = np.empty(6)
+            r[0:3] = mp[j] - (x[0:3] + lever)
+            r[3:6] = _log3(_mm3(mR[j], _mm3(R, R_ic).T))
+            H[0:3, 6:9] = -_skew3(lever)
+            PHt = P @ H.T
+            S_inv = np.linalg.inv(H @ PHt + mcov[j])
+            if r @ S_inv @ r <= gate or run >= gate_reset:
+                K = PHt @ S_inv
+                dx = K @ r
+                x = x.copy()
+                x[0:6] += dx[0:6]
+                x[6:15] += dx[9:18]
+                R = _mm3(_exp3(dx[6:9]), R)
+                IKH = I18 - K @ H
+                P = IKH @ P @ IKH.T + K @ mcov[j] @ K.T  # Joseph form: stays symmetric positive
+                last = times[k]
+                accepted += 1
+                run = 0
+            else:
+                rejected += 1
+                run += 1
+        since[k] = times[k] - last
+        Xpost[k + 1], Rpost[k + 1], Ppost[k + 1] = x, R, P
+    return accepted, rejected
+
+
+@njit(cache=True)
+def _rts_backward(Xs, Rs, Ps, Xprior, Rprior, dts, dR, dv, dp, dR_dbg, dv_dba, dv_dbg, dp_dba, dp_dbg, pcov, qba, qbg):
+    """Rauch-Tung-Striebel on the error state, about the filter's estimates, in
+    place: (Xs, Rs, Ps) come in as the posteriors and leave smoothed."""
+    d = np.empty(18)
+    for k in range(len(Xs) - 2, -1, -1):
+        # the transition from the filter's posterior k (Xs[k] is still that: it is smoothed below)
+        _, _, F, Q = _transition(Xs[k], Rs[k], dts[k], dR[k], dv[k], dp[k], dR_dbg[k], dv_dba[k], dv_dbg[k],
+                                 dp_dba[k], dp_dbg[k], pcov[k], qba, qbg)
+        FP = F @ Ps[k]
+        Pp = FP @ F.T + Q  # the prior covariance, as the filter had it
+        C = np.linalg.solve(Pp, FP).T  # P_k F^T Pp^-1 (both symmetric)
+        d[0:6] = Xs[k + 1, 0:6] - Xprior[k + 1, 0:6]
+        d[6:9] = _log3(_mm3(Rs[k + 1], Rprior[k + 1].T))
+        d[9:18] = Xs[k + 1, 6:15] - Xprior[k + 1, 6:15]
+        dx = C @ d
+        Ps[k] = Ps[k] + C @ (Ps[k + 1] - Pp) @ C.T
+        Xs[k, 0:6] += dx[0:6]
+        Xs[k, 6:15] += dx[9:18]
+        Rs[k] = _mm3(_exp3(dx[6:9]), Rs[k])
+
+
+@contextlib.contextmanager
+def _small_pages():
+    """numpy asks the kernel for huge pages for arrays of 4 MB and more. On a
+    virtual machine a huge-page fault can cost milliseconds: on ours a
+    10-minute fusion spent 3-8 s of system time in them against 1-2 s of
+    arithmetic (docs/benchmarks.md). The filter's arrays are written once, so
+    huge pages gain nothing here; numpy's setting is restored after."""
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage
+    except ImportError:  # numpy 1.x
+        try:
+            from numpy.core.multiarray import _set_madvise_hugepage
+        except ImportError:
+            _set_madvise_hugepage = None
+    if _set_madvise_hugepage is None:
+        yield
+        return
+    before = _set_madvise_hugepage(False)
+    try:
+        yield
+    finally:
+        _set_madvise_hugepage(before)
+
+
 def fuse(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_cam: np.ndarray, noise: NoiseModel,
          options: FusionOptions = FusionOptions()) -> FusedTrajectory:
     """Filter (and with ``options.smooth``, smooth) the IMU with the pose
     measurements; the camera pose at ``t_query`` (session clock)."""
+    with _small_pages():
+        return _fuse(imu, meas, t_query, T_imu_cam, noise, options)
+
+
+def _fuse(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_cam: np.ndarray, noise: NoiseModel,
+          options: FusionOptions) -> FusedTrajectory:
     check_overlap(imu, meas)
-    R_ic, t_ic = T_imu_cam[:3, :3], T_imu_cam[:3, 3]
+    R_ic, t_ic = np.ascontiguousarray(T_imu_cam[:3, :3], float), np.ascontiguousarray(T_imu_cam[:3, 3], float)
     # events: measurements and queries, in time order; the first one starts the filter
     lo, hi = imu.t[0], imu.t[-1]
     mk = (meas.t >= lo) & (meas.t <= hi)
+    tm, jm = meas.t[mk], np.flatnonzero(mk)
     tq = np.clip(t_query, lo, hi)
-    times = np.concatenate([meas.t[mk], tq])
-    kind = np.concatenate([np.flatnonzero(mk), -1 - np.arange(len(tq))])  # >= 0: measurement index; < 0: query
+    # a query at a measurement's instant (fuse's default output) takes that
+    # measurement's state (the last one there) instead of an event of its own
+    pos = np.searchsorted(tm, tq, side="right") - 1
+    same = (pos >= 0) & (tm[np.maximum(pos, 0)] == tq)
+    extra = np.flatnonzero(~same)
+    times = np.concatenate([tm, tq[extra]])
+    kind = np.concatenate([jm, -1 - extra])  # >= 0: measurement index; < 0: query
     order = np.lexsort((kind < 0, times))  # a measurement before a query at the same instant
     times, kind = times[order], kind[order]
+    rank = np.empty(len(order), int)
+    rank[order] = np.arange(len(order))
+    K = len(t_query)
+    s = np.empty(K, int)  # the state index of each query (event k is state k + 1)
+    s[extra] = rank[len(tm) + np.arange(len(extra))] + 1
+    s[same] = rank[pos[same]] + 1
     t_ev = np.concatenate([[times[0]], times])  # event 0 is the initial state
     g0 = initial_gravity(imu, meas, R_ic)
     pre = preintegrate(imu, t_ev, np.zeros(3), np.zeros(3), noise)
+    pre_args = (pre.dt, pre.dR, pre.dv, pre.dp, pre.dR_dbg, pre.dv_dba, pre.dv_dbg, pre.dp_dba, pre.dp_dbg, pre.cov)
 
     # the first state: the first measurement's pose, at rest
     j0 = int(np.flatnonzero(mk)[0])
     R0 = meas.R[j0] @ R_ic.T
-    x = _Nominal(meas.p[j0] - R0 @ t_ic, np.zeros(3), R0, np.zeros(3), np.zeros(3), g0)
+    x0 = np.concatenate([meas.p[j0] - R0 @ t_ic, np.zeros(9), g0])
     o = options
-    P = np.diag(np.concatenate([np.full(3, o.init_pos_std), np.full(3, o.init_vel_std), np.full(3, o.init_rot_std),
-                                np.full(3, o.init_ba_std), np.full(3, o.init_bg_std), np.full(3, o.init_g_std)]) ** 2)
-    E = len(times)
-    xs_post, Ps_post, Ps_prior, Fs, xs_prior = [x], [P], [None], [None], [None]
-    last_update = -np.inf
-    since = np.full(E, np.inf)
-    accepted = rejected = run_rejected = 0
+    P0 = np.diag(np.concatenate([np.full(3, o.init_pos_std), np.full(3, o.init_vel_std), np.full(3, o.init_rot_std),
+                                 np.full(3, o.init_ba_std), np.full(3, o.init_bg_std), np.full(3, o.init_g_std)]) ** 2)
     qba, qbg = noise.accel_random_walk ** 2, noise.gyro_random_walk ** 2
-    I3 = np.eye(3)
-    for k in range(E):
-        d = pre.dt[k]
-        # bias-corrected pre-integration (first order about the pre-integration's zero bias)
-        dR = pre.dR[k] @ _exp1(pre.dR_dbg[k] @ x.bg)
-        dv = pre.dv[k] + pre.dv_dba[k] @ x.ba + pre.dv_dbg[k] @ x.bg
-        dp = pre.dp[k] + pre.dp_dba[k] @ x.ba + pre.dp_dbg[k] @ x.bg
-        Ri = x.R
-        xn = _Nominal(x.p + x.v * d + 0.5 * x.g * d * d + Ri @ dp, x.v + x.g * d + Ri @ dv, Ri @ dR, x.ba, x.bg, x.g)
-        Rj = xn.R
-        F = np.eye(N_STATE)
-        F[P_, V_] = I3 * d
-        F[P_, TH] = -skew(Ri @ dp)
-        F[P_, BA] = Ri @ pre.dp_dba[k]
-        F[P_, BG] = Ri @ pre.dp_dbg[k]
-        F[P_, G_] = I3 * (0.5 * d * d)
-        F[V_, TH] = -skew(Ri @ dv)
-        F[V_, BA] = Ri @ pre.dv_dba[k]
-        F[V_, BG] = Ri @ pre.dv_dbg[k]
-        F[V_, G_] = I3 * d
-        F[TH, BG] = Rj @ pre.dR_dbg[k]
-        # pre-integration noise into the world frame: [dphi (at j), dv, dp] -> [th, v, p]
-        Q = np.zeros((N_STATE, N_STATE))
-        T = np.zeros((9, 9))
-        T[0:3, 6:9] = Ri  # p  <- dp
-        T[3:6, 3:6] = Ri  # v  <- dv
-        T[6:9, 0:3] = Rj  # th <- dphi
-        Q[0:9, 0:9] = T @ pre.cov[k] @ T.T
-        Q[BA, BA] = I3 * (qba * d)
-        Q[BG, BG] = I3 * (qbg * d)
-        Pp = F @ P @ F.T + Q
-        x, P = xn, Pp
-        xs_prior.append(x)  # states are never changed in place
-        Ps_prior.append(Pp)
-        Fs.append(F)
-        j = kind[k]
-        if j >= 0:
-            # pose measurement of the camera: T_world_cam = T_world_imu T_imu_cam
-            Rc = x.R @ R_ic
-            pc = x.p + x.R @ t_ic
-            r = np.concatenate([meas.p[j] - pc, _log1(meas.R[j] @ Rc.T)])
-            H = np.zeros((6, N_STATE))
-            H[0:3, P_] = I3
-            H[0:3, TH] = -skew(x.R @ t_ic)
-            H[3:6, TH] = I3
-            PHt = P @ H.T
-            S = H @ PHt + meas.cov[j]
-            Sinv_r = np.linalg.solve(S, r)
-            if r @ Sinv_r <= o.gate_chi2 or run_rejected >= o.gate_reset:
-                K = np.linalg.solve(S, PHt.T).T
-                x = x.plus(K @ r)
-                IKH = np.eye(N_STATE) - K @ H
-                P = IKH @ P @ IKH.T + K @ meas.cov[j] @ K.T  # Joseph form: stays symmetric positive
-                last_update = times[k]
-                accepted += 1
-                run_rejected = 0
-            else:
-                rejected += 1
-                run_rejected += 1
-        since[k] = times[k] - last_update
-        xs_post.append(x)
-        Ps_post.append(P)
-
+    f64 = np.ascontiguousarray
+    n = len(times) + 1
+    Xs, Rs, Ps = np.empty((n, 15)), np.empty((n, 3, 3)), np.empty((n, 18, 18))
+    Xpr, Rpr = np.empty((n, 15)), np.empty((n, 3, 3))
+    since = np.full(n - 1, np.inf)
+    accepted, rejected = _eskf_forward(
+        times, kind, *pre_args, f64(meas.p, float), f64(meas.R, float), f64(meas.cov, float), R_ic, t_ic, x0, R0, P0,
+        qba, qbg, float(o.gate_chi2), int(o.gate_reset), Xs, Rs, Ps, Xpr, Rpr, since)
     if options.smooth:
-        xs, Ps = _rts(xs_post, Ps_post, xs_prior, Ps_prior, Fs)
-    else:
-        xs, Ps = xs_post, Ps_post
-    # queries back in their order
-    qk = np.flatnonzero(kind < 0)
-    qi = -1 - kind[qk]
-    K = len(t_query)
-    out_p, out_R = np.zeros((K, 3)), np.zeros((K, 3, 3))
-    out_ba, out_bg = np.zeros((K, 3)), np.zeros((K, 3))
-    pstd, rstd, snc = np.zeros(K), np.zeros(K), np.zeros(K)
-    for k, i in zip(qk, qi):
-        s, Pk = xs[k + 1], Ps[k + 1]
-        out_R[i] = s.R @ R_ic
-        out_p[i] = s.p + s.R @ t_ic
-        out_ba[i], out_bg[i] = s.ba, s.bg
-        # the camera's position covariance includes the lever arm's share of rotation
-        Jp = np.zeros((3, N_STATE))
-        Jp[:, P_] = I3
-        Jp[:, TH] = -skew(s.R @ t_ic)
-        pstd[i] = np.sqrt(np.linalg.eigvalsh(Jp @ Pk @ Jp.T)[-1])
-        rstd[i] = np.degrees(np.sqrt(np.linalg.eigvalsh(Pk[TH, TH])[-1]))
-        snc[i] = since[k]
-    last = xs[-1] if not options.smooth else xs[1]
-    Pl = Ps[-1] if not options.smooth else Ps[1]
-    return FusedTrajectory(np.asarray(t_query, float), out_p, out_R, out_ba, out_bg, last.g.copy(),
-                           np.sqrt(np.diag(Pl)[G_]), pstd, rstd, snc, accepted, rejected)
-
-
-def _rts(xs_post, Ps_post, xs_prior, Ps_prior, Fs):
-    """Rauch-Tung-Striebel on the error state, about the filter's estimates."""
-    n = len(xs_post)
-    xs, Ps = [None] * n, [None] * n
-    xs[-1], Ps[-1] = xs_post[-1], Ps_post[-1]
-    for k in range(n - 2, -1, -1):
-        Pp = Ps_prior[k + 1]
-        C = np.linalg.solve(Pp, Fs[k + 1] @ Ps_post[k]).T  # P_k F^T Pp^-1 (both symmetric)
-        d = C @ xs[k + 1].minus(xs_prior[k + 1])
-        xs[k] = xs_post[k].plus(d)
-        Ps[k] = Ps_post[k] + C @ (Ps[k + 1] - Pp) @ C.T
-    return xs, Ps
+        _rts_backward(Xs, Rs, Ps, Xpr, Rpr, *pre_args, qba, qbg)
+    snc = since[s - 1]
+    Rw = Rs[s]
+    lever = np.einsum("nij,j->ni", Rw, t_ic)
+    out_R = Rw @ R_ic
+    out_p = Xs[s, 0:3] + lever
+    # the camera's position covariance includes the lever arm's share of rotation
+    A = -_skew_n(lever)
+    Pq = Ps[s]
+    At = np.swapaxes(A, 1, 2)
+    cov_p = Pq[:, P_, P_] + Pq[:, P_, TH] @ At + A @ Pq[:, TH, P_] + A @ Pq[:, TH, TH] @ At
+    pstd = np.sqrt(np.linalg.eigvalsh(cov_p)[:, -1])
+    rstd = np.degrees(np.sqrt(np.linalg.eigvalsh(Pq[:, TH, TH])[:, -1]))
+    last = 1 if options.smooth else len(Xs) - 1  # smoothed: the start knows everything; filtered: the end
+    return FusedTrajectory(np.asarray(t_query, float), out_p, out_R, Xs[s, 6:9], Xs[s, 9:12], Xs[last, 12:15].copy(),
+                           np.sqrt(np.diag(Ps[last])[G_]), pstd, rstd, snc, int(accepted), int(rejected))
 
 
 def interpolate_markers(meas: PoseMeasurements, t_query: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
