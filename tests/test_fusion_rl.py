@@ -8,10 +8,10 @@ from scipy.spatial.transform import Rotation
 
 from agrumi.fusion import ImuSamples, NoiseModel, PoseMeasurements, fuse
 from agrumi.fusion_rl import (
-    RlEkf,
-    RlOptions,
     euler_rate_matrix,
     fuse_rl,
+    rl_correct,
+    rl_transfer,
     rot_of,
     rpy_of,
 )
@@ -24,13 +24,12 @@ def test_jacobian_is_the_derivative_of_the_transfer_function():
     x = rng.normal(0, 0.6, 15)
     dt = 0.02
     for option in (False, True):  # and with the omega x v term added
-        f = RlEkf(RlOptions(omega_cross_v=option))
-        F, J = f.transfer(x, dt)
+        F, J = rl_transfer(x, dt, option)
         num = np.zeros((15, 15))
         for j in range(15):
             h = np.zeros(15)
             h[j] = 1e-6
-            num[:, j] = (f.transfer(x + h, dt)[0] @ (x + h) - f.transfer(x - h, dt)[0] @ (x - h)) / 2e-6
+            num[:, j] = (rl_transfer(x + h, dt, option)[0] @ (x + h) - rl_transfer(x - h, dt, option)[0] @ (x - h)) / 2e-6
         assert np.abs(J - num).max() < 1e-7
     # and the position moves by the body velocity rotated into the world
     assert np.allclose((F @ x)[0:3] - x[0:3], rot_of(x[3:6]) @ (x[6:9] * dt + 0.5 * x[12:15] * dt * dt))
@@ -51,12 +50,19 @@ def test_rpy_and_euler_rates_follow_tf2():
 def test_mahalanobis_gate_is_in_sigmas_whatever_the_dimension():
     """checkMahalanobisThreshold: a 3-dim innovation at a squared distance of 9
     (3 sigmas on one axis) passes a 3.1-sigma gate and fails a 2.9-sigma one."""
+    P = np.eye(15) * 1e-9
+    P[0:3, 0:3] = np.eye(3) * 0.5
+    z = np.array([3.0, 0.0, 0.0])  # S = 0.5 + 0.5 = 1 on each axis
     for sigmas, ok in ((3.1, True), (2.9, False)):
-        f = RlEkf(RlOptions())
-        f.process(0.0, np.arange(0, 3), np.zeros(3), np.eye(3) * 0.5, sigmas)
-        z = np.array([3.0, 0.0, 0.0])  # S = 0.5 + 0.5 = 1 on each axis
-        assert f.process(0.0, np.arange(0, 3), z, np.eye(3) * 0.5, sigmas) is ok
-        assert np.isclose(f.x[0], 1.5 if ok else 0.0)
+        x, P1, accepted = rl_correct(np.zeros(15), P, np.arange(0, 3), z, np.eye(3) * 0.5, sigmas)
+        assert accepted is ok
+        assert np.isclose(x[0], 1.5 if ok else 0.0) and np.isclose(P1[0, 0], 0.25 if ok else 0.5)
+    # the angle innovation is wrapped: yaw 3.1 measured against a state at -3.1 is 0.083 rad off, not 6.2
+    x = np.zeros(15)
+    x[5] = -3.1
+    xn, _, accepted = rl_correct(x, np.eye(15), np.array([5]), np.array([3.1]), np.eye(1), 1.0)
+    expected = -3.1 - (2 * np.pi - 6.2) / 2  # half of the 0.083 rad, the other way round the circle
+    assert accepted and abs((xn[5] - expected + np.pi) % (2 * np.pi) - np.pi) < 1e-9 and -np.pi <= xn[5] <= np.pi
 
 
 def _synthetic(speed: float):

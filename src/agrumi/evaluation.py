@@ -53,3 +53,25 @@ def nees_bounds(n: int, dof: int = 6, confidence: float = 0.95) -> tuple[float, 
 
     a = (1 - confidence) / 2
     return float(chi2.ppf(a, dof * n) / n), float(chi2.ppf(1 - a, dof * n) / n)
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+    """The similarity (R, t, s) minimising sum |dst - (s R src + t)|^2 over
+    point pairs (N,3) (Umeyama 1991); s = 1 unless ``with_scale`` (SE(3) vs Sim(3))."""
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    xs, xd = src - mu_s, dst - mu_d
+    U, D, Vt = np.linalg.svd(xd.T @ xs / len(src))
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1  # a reflection is not a rotation
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(D) @ S) / np.mean(np.sum(xs ** 2, axis=1))) if with_scale else 1.0
+    return R, mu_d - s * R @ mu_s, s
+
+
+def aligned_errors(p: np.ndarray, R: np.ndarray, p_true: np.ndarray, R_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position (m) and rotation (deg) errors after the SE(3) alignment of the
+    estimated positions onto the true ones (evo's ``--align``)."""
+    Ra, ta, _ = umeyama(p, p_true)
+    ep, er, _ = pose_errors(p @ Ra.T + ta, Ra @ R, p_true, R_true)
+    return ep, er

@@ -31,6 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.spatial.transform import Rotation
 
 from .fusion import (
@@ -48,9 +49,6 @@ N_RL = 15
 X_, RPY, V_, W_, A_ = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
 #: FilterBase::reset()'s process noise (per second; the filter adds Q * dt)
 DEFAULT_Q_DIAG = (0.05, 0.05, 0.06, 0.03, 0.03, 0.06, 0.025, 0.025, 0.04, 0.01, 0.01, 0.02, 0.01, 0.01, 0.015)
-_POSE_IDX = np.arange(0, 6)
-_TWIST_IDX = np.arange(9, 12)
-_ACC_IDX = np.arange(12, 15)
 
 
 @dataclass(frozen=True)
@@ -118,114 +116,156 @@ def pose_measurements_rl(meas: PoseMeasurements, T_imu_cam: np.ndarray, R_lw: np
     return z, cov
 
 
-class RlEkf:
-    """``Ekf`` with ``FilterBase::processMeasurement``: one filter, stepped by
-    measurements in time order."""
+# -- the filter, compiled with numba (a Python loop over 200 IMU samples a second
+# took 20 s for 10 minutes); x is the 15-state, P its covariance ------------------------
+@njit(cache=True)
+def rl_transfer(x, dt, omega_cross_v=False):
+    """``Ekf::predict``'s transfer function and its Jacobian at state x."""
+    r, p, y = x[3], x[4], x[5]
+    vx, vy, vz, vp, vyaw = x[6], x[7], x[8], x[10], x[11]
+    ax, ay, az = x[12], x[13], x[14]
+    sp, cp = np.sin(p), np.cos(p)
+    cpi = 1.0 / cp
+    tp = sp * cpi
+    sr, cr, sy, cy = np.sin(r), np.cos(r), np.sin(y), np.cos(y)
+    F = np.eye(N_RL)
+    Rb = np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                   [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                   [-sp, cp * sr, cp * cr]])
+    F[0:3, 6:9] = Rb * dt
+    F[0:3, 12:15] = 0.5 * Rb * dt * dt
+    F[3, 9], F[3, 10], F[3, 11] = dt, sr * tp * dt, cr * tp * dt
+    F[4, 10], F[4, 11] = cr * dt, -sr * dt
+    F[5, 10], F[5, 11] = sr * cpi * dt, cr * cpi * dt
+    for i in range(3):
+        F[6 + i, 12 + i] = dt
+    h = 0.5 * dt * dt
+    v, a = np.array([vx, vy, vz]), np.array([ax, ay, az])
+    # the partial derivatives of ekf.cpp, written as d(Rb)/d(angle) @ (v dt + a dt^2 / 2)
+    u = v * dt + a * h
+    dR_dr = np.array([[0.0, cy * sp * cr + sy * sr, -cy * sp * sr + sy * cr],
+                      [0.0, sy * sp * cr - cy * sr, -sy * sp * sr - cy * cr],
+                      [0.0, cp * cr, -cp * sr]])
+    dR_dp = np.array([[-cy * sp, cy * cp * sr, cy * cp * cr],
+                      [-sy * sp, sy * cp * sr, sy * cp * cr],
+                      [-cp, -sp * sr, -sp * cr]])
+    dR_dy = np.array([[-sy * cp, -sy * sp * sr - cy * cr, -sy * sp * cr + cy * sr],
+                      [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                      [0.0, 0.0, 0.0]])
+    J = F.copy()
+    J[0:3, 3], J[0:3, 4], J[0:3, 5] = dR_dr @ u, dR_dp @ u, dR_dy @ u
+    J[3, 3] = 1.0 + (cr * tp * vp - sr * tp * vyaw) * dt
+    J[3, 4] = (cpi * cpi * sr * vp + cpi * cpi * cr * vyaw) * dt
+    J[4, 3] = (-sr * vp - cr * vyaw) * dt
+    J[5, 3] = (cr * cpi * vp - sr * cpi * vyaw) * dt
+    J[5, 4] = (sr * tp * cpi * vp + cr * tp * cpi * vyaw) * dt
+    if omega_cross_v:
+        # v += -(w x v) dt: linear in v for a given w, so it goes into F; J also has d/dw
+        w = x[9:12]
+        Sw = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+        Sv = np.array([[0.0, -vz, vy], [vz, 0.0, -vx], [-vy, vx, 0.0]])
+        F[6:9, 6:9] -= Sw * dt
+        J[6:9, 6:9] = F[6:9, 6:9]
+        J[6:9, 9:12] = Sv * dt
+    return F, J
 
-    def __init__(self, options: RlOptions):
-        self.o = options
-        self.x = np.zeros(N_RL)
-        self.P = np.eye(N_RL) * options.initial_covariance
-        self.Q = np.diag(options.process_noise_diag)
-        self.t: float | None = None
-        self.accepted = self.rejected = 0
 
-    # -- Ekf::predict ----------------------------------------------------------------
-    def transfer(self, x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """The transfer function and its Jacobian at state x."""
-        r, p, y = x[3], x[4], x[5]
-        vx, vy, vz, vp, vyaw = x[6], x[7], x[8], x[10], x[11]
-        ax, ay, az = x[12], x[13], x[14]
-        sp, cp = np.sin(p), np.cos(p)
-        cpi = 1.0 / cp
-        tp = sp * cpi
-        sr, cr, sy, cy = np.sin(r), np.cos(r), np.sin(y), np.cos(y)
-        F = np.eye(N_RL)
-        Rb = np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                       [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                       [-sp, cp * sr, cp * cr]])
-        F[X_, V_] = Rb * dt
-        F[X_, A_] = 0.5 * Rb * dt * dt
-        F[3, 9], F[3, 10], F[3, 11] = dt, sr * tp * dt, cr * tp * dt
-        F[4, 10], F[4, 11] = cr * dt, -sr * dt
-        F[5, 10], F[5, 11] = sr * cpi * dt, cr * cpi * dt
-        F[V_, A_] = np.eye(3) * dt
-        h = 0.5 * dt * dt
-        v, a = np.array([vx, vy, vz]), np.array([ax, ay, az])
-        # the partial derivatives of ekf.cpp, written as d(Rb)/d(angle) @ (v dt + a dt^2 / 2)
-        u = v * dt + a * h
-        dR_dr = np.array([[0.0, cy * sp * cr + sy * sr, -cy * sp * sr + sy * cr],
-                          [0.0, sy * sp * cr - cy * sr, -sy * sp * sr - cy * cr],
-                          [0.0, cp * cr, -cp * sr]])
-        dR_dp = np.array([[-cy * sp, cy * cp * sr, cy * cp * cr],
-                          [-sy * sp, sy * cp * sr, sy * cp * cr],
-                          [-cp, -sp * sr, -sp * cr]])
-        dR_dy = np.array([[-sy * cp, -sy * sp * sr - cy * cr, -sy * sp * cr + cy * sr],
-                          [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                          [0.0, 0.0, 0.0]])
-        J = F.copy()
-        J[X_, 3], J[X_, 4], J[X_, 5] = dR_dr @ u, dR_dp @ u, dR_dy @ u
-        J[3, 3] = 1.0 + (cr * tp * vp - sr * tp * vyaw) * dt
-        J[3, 4] = (cpi * cpi * sr * vp + cpi * cpi * cr * vyaw) * dt
-        J[4, 3] = (-sr * vp - cr * vyaw) * dt
-        J[5, 3] = (cr * cpi * vp - sr * cpi * vyaw) * dt
-        J[5, 4] = (sr * tp * cpi * vp + cr * tp * cpi * vyaw) * dt
-        if self.o.omega_cross_v:
-            # v += -(w x v) dt: linear in v for a given w, so it goes into F; J also has d/dw
-            F[V_, V_] -= skew(x[W_]) * dt
-            J[V_, V_] = F[V_, V_]
-            J[V_, W_] = skew(v) * dt
-        return F, J
+@njit(cache=True)
+def _wrap_rpy(x):
+    for i in range(3, 6):
+        x[i] = (x[i] + np.pi) % (2 * np.pi) - np.pi
 
-    def predict(self, t: float) -> None:
-        dt = t - self.t
-        if dt > 0:  # "only want to carry out a prediction if it's forward in time"
-            F, J = self.transfer(self.x, dt)
-            self.x = F @ self.x
-            self.x[RPY] = _wrap(self.x[RPY])
-            self.P = J @ self.P @ J.T + dt * self.Q
-            self.t = t
 
-    def predicted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """State and covariance at t without changing the filter (an output instant)."""
-        dt = t - self.t
-        if dt <= 0:
-            return self.x, self.P
-        F, J = self.transfer(self.x, dt)
-        x = F @ self.x
-        x[RPY] = _wrap(x[RPY])
-        return x, J @ self.P @ J.T + dt * self.Q
+@njit(cache=True)
+def rl_predict(x, P, Q, dt, omega_cross_v=False):
+    """``Ekf::predict``: "only want to carry out a prediction if it's forward in time"."""
+    if dt <= 0:
+        return x, P
+    F, J = rl_transfer(x, dt, omega_cross_v)
+    xn = F @ x
+    _wrap_rpy(xn)
+    return xn, J @ P @ J.T + dt * Q
 
-    # -- Ekf::correct ----------------------------------------------------------------
-    def correct(self, idx: np.ndarray, z: np.ndarray, R: np.ndarray, sigmas: float) -> bool:
-        R = R.copy()
-        d = np.diag_indices(len(idx))
-        R[d] = np.maximum(np.abs(R[d]), 1e-9)  # negative -> absolute; tiny -> 1e-9, as correct() does
-        PHt = self.P[:, idx]
-        S_inv = np.linalg.inv(PHt[idx] + R)
-        K = PHt @ S_inv
-        innov = z - self.x[idx]
-        ang = (idx >= 3) & (idx < 6)
-        innov[ang] = _wrap(innov[ang])
-        if innov @ S_inv @ innov >= sigmas * sigmas:
-            return False
-        self.x = self.x + K @ innov
-        G = np.eye(N_RL)
-        G[:, idx] -= K
-        self.P = G @ self.P @ G.T + K @ R @ K.T
-        self.x[RPY] = _wrap(self.x[RPY])
-        return True
 
-    def process(self, t: float, idx: np.ndarray, z: np.ndarray, R: np.ndarray, sigmas: float) -> bool:
-        """``FilterBase::processMeasurement``: the first measurement initialises
-        the members it measures (state and covariance)."""
-        if self.t is None:
-            self.x[idx] = z
-            self.P[np.ix_(idx, idx)] = R
-            self.t = t
-            return True
-        self.predict(t)
-        return self.correct(idx, z, R, sigmas)
+@njit(cache=True)
+def rl_correct(x, P, idx, z, R, sigmas):
+    """``Ekf::correct`` for the members ``idx``: (x, P, accepted)."""
+    n = len(idx)
+    R = R.copy()
+    for i in range(n):
+        # negative -> absolute; tiny -> 1e-9, as correct() does
+        R[i, i] = max(abs(R[i, i]), 1e-9)
+    PHt = np.empty((N_RL, n))
+    for j in range(n):
+        PHt[:, j] = P[:, idx[j]]
+    HPHt = np.empty((n, n))
+    for i in range(n):
+        HPHt[i] = PHt[idx[i]]
+    S_inv = np.linalg.inv(HPHt + R)
+    K = PHt @ S_inv
+    innov = np.empty(n)
+    for i in range(n):
+        innov[i] = z[i] - x[idx[i]]
+        if 3 <= idx[i] < 6:
+            innov[i] = (innov[i] + np.pi) % (2 * np.pi) - np.pi
+    if innov @ S_inv @ innov >= sigmas * sigmas:  # checkMahalanobisThreshold
+        return x, P, False
+    xn = x + K @ innov
+    G = np.eye(N_RL)
+    for j in range(n):
+        G[:, idx[j]] -= K[:, j]
+    Pn = G @ P @ G.T + K @ R @ K.T
+    _wrap_rpy(xn)
+    return xn, Pn, True
+
+
+@njit(cache=True)
+def _rl_run(times, kind, index, zp, Rp, gyro, accel, Rg, Ra, Q, P_init, pose_sigmas, twist_sigmas, accel_sigmas, g,
+            omega_cross_v, xs, Ps, since):
+    """``FilterBase::processMeasurement`` over the events in time order: poses
+    (kind 0), IMU samples (1; the twist, then the acceleration) and output
+    instants (2: the state predicted there, the filter left as it is). The
+    first pose initialises the members it measures, the rest stay at P_init."""
+    x = np.zeros(N_RL)
+    P = np.eye(N_RL) * P_init
+    pose_idx, twist_idx, acc_idx = np.arange(0, 6), np.arange(9, 12), np.arange(12, 15)
+    t_last, started = 0.0, False
+    last_pose = -np.inf
+    accepted = rejected = 0
+    for e in range(len(times)):
+        t, k, i = times[e], kind[e], index[e]
+        if k == 2:
+            if started:
+                xs[i], Ps[i] = rl_predict(x, P, Q, t - t_last, omega_cross_v)
+                since[i] = t - last_pose
+            else:  # before the first pose: nothing known
+                xs[i], Ps[i] = x, P
+            continue
+        if not started:
+            if k != 0:
+                continue  # the IMU alone cannot place the gripper: wait for a pose
+            x[0:6] = zp[i]
+            P[0:6, 0:6] = Rp[i]
+            t_last, started, last_pose = t, True, t
+            accepted += 1
+            continue
+        x, P = rl_predict(x, P, Q, t - t_last, omega_cross_v)
+        t_last = max(t, t_last)
+        if k == 0:
+            x, P, ok = rl_correct(x, P, pose_idx, zp[i], Rp[i], pose_sigmas)
+            if ok:
+                accepted += 1
+                last_pose = t
+            else:
+                rejected += 1
+        else:
+            # gravity comes off with the orientation the filter holds (prepareAcceleration:
+            # R^T (0, 0, g) is g times the bottom row of R)
+            r, p = x[3], x[4]
+            acc = accel[i] - g * np.array([-np.sin(p), np.cos(p) * np.sin(r), np.cos(p) * np.cos(r)])
+            x, P, _ = rl_correct(x, P, twist_idx, gyro[i], Rg, twist_sigmas)
+            x, P, _ = rl_correct(x, P, acc_idx, acc, Ra, accel_sigmas)
+    return accepted, rejected
 
 
 def fuse_rl(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_cam: np.ndarray, noise: NoiseModel,
@@ -242,38 +282,19 @@ def fuse_rl(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_
     # the IMU message's covariances: the white noise per sample
     Rg = np.eye(3) * noise_std_discrete(noise.gyro_noise_density, rate) ** 2
     Ra = np.eye(3) * noise_std_discrete(noise.accel_noise_density, rate) ** 2
-    m_imu = imu.t >= meas.t[0]
     # events in time order: poses (kind 0), IMU samples (kind 1), queries (kind 2)
-    times = np.concatenate([meas.t, imu.t[m_imu], t_query])
-    kind = np.concatenate([np.zeros(len(meas.t), int), np.ones(int(m_imu.sum()), int), np.full(len(t_query), 2)])
-    index = np.concatenate([np.arange(len(meas.t)), np.flatnonzero(m_imu), np.arange(len(t_query))])
+    K, M, N = len(t_query), len(meas.t), len(imu.t)
+    times = np.concatenate([meas.t, imu.t, t_query]).astype(float)
+    kind = np.concatenate([np.zeros(M, np.int64), np.ones(N, np.int64), np.full(K, 2, np.int64)])
+    index = np.concatenate([np.arange(M), np.arange(N), np.arange(K)]).astype(np.int64)
     order = np.lexsort((kind, times))
-    f = RlEkf(options)
     o = options
-    K = len(t_query)
-    xs, Ps = np.zeros((K, N_RL)), np.zeros((K, N_RL, N_RL))
-    since = np.full(K, np.inf)
-    last_pose = -np.inf
-    gz = np.array([0.0, 0.0, o.gravity_m_s2])
-    for e in order:
-        t, k, i = times[e], kind[e], index[e]
-        if k == 0:
-            if f.process(t, _POSE_IDX, zp[i], Rp[i], o.pose_rejection_sigmas):
-                f.accepted += 1
-                last_pose = t
-            else:
-                f.rejected += 1
-        elif k == 1:
-            # twist first, then acceleration: separate measurements of one message;
-            # gravity comes off with the orientation the filter holds now
-            acc = imu.accel[i] - rot_of(f.x[RPY]).T @ gz
-            f.process(t, _TWIST_IDX, imu.gyro[i], Rg, o.twist_rejection_sigmas)
-            f.process(t, _ACC_IDX, acc, Ra, o.accel_rejection_sigmas)
-        elif f.t is None:
-            xs[i], Ps[i] = f.x, f.P  # before the first pose: nothing known
-        else:
-            xs[i], Ps[i] = f.predicted(t)
-            since[i] = t - last_pose
+    xs, Ps, since = np.zeros((K, N_RL)), np.zeros((K, N_RL, N_RL)), np.full(K, np.inf)
+    c = np.ascontiguousarray
+    accepted, rejected = _rl_run(times[order], kind[order], index[order], c(zp), c(Rp), c(imu.gyro, float),
+                                 c(imu.accel, float), Rg, Ra, np.diag(o.process_noise_diag).astype(float),
+                                 float(o.initial_covariance), float(o.pose_rejection_sigmas), float(o.twist_rejection_sigmas),
+                                 float(o.accel_rejection_sigmas), float(o.gravity_m_s2), bool(o.omega_cross_v), xs, Ps, since)
     # back to the world frame and the camera
     R_wl = R_lw.T
     R_wi = R_wl @ rot_of(xs[:, RPY])
@@ -281,9 +302,9 @@ def fuse_rl(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_
     out_R = R_wi @ R_ic
     out_p = p_w + np.einsum("nij,j->ni", R_wi, T_imu_cam[:3, 3])
     pos_std = np.sqrt(np.linalg.eigvalsh(Ps[:, X_, X_])[:, -1])
-    E = np.stack([euler_rate_matrix(r) for r in xs[:, RPY]])
+    E = np.stack([euler_rate_matrix(r) for r in xs[:, RPY]]) if K else np.zeros((0, 3, 3))
     rot_cov = E @ Ps[:, RPY, RPY] @ np.swapaxes(E, 1, 2)
     rot_std = np.degrees(np.sqrt(np.linalg.eigvalsh(rot_cov)[:, -1]))
     zeros = np.zeros((K, 3))
     return FusedTrajectory(np.asarray(t_query, float), out_p, out_R, zeros, zeros.copy(), g_w, np.zeros(3),
-                           pos_std, rot_std, since, f.accepted, f.rejected)
+                           pos_std, rot_std, since, int(accepted), int(rejected))
