@@ -11,7 +11,9 @@ simulator's. Per session:
    the largest error inside the blackouts that groundtruth/events.json lists
    (the occlusion preset: every external camera blind 1 s in every 5 s);
 2. the clock offsets, gravity and IMU biases against the truth;
-3. the fusion alone, given the true clock offsets.
+3. the fusion alone, given the true clock offsets, and what robot_localization's
+   choices cost (its gate, the omega x v term it lacks, its error against the
+   time since the last pose).
 
     python benchmarks/fusion.py [SESSION ...] [--repeat 3]
 """
@@ -29,7 +31,9 @@ import numpy as np
 from agrumi.config import load_session
 from agrumi.evaluation import aligned_errors, interpolate_poses, trajectory_errors
 from agrumi.formats import read_json, read_rig_json, read_tum
-from agrumi.track import METHODS, load_track_inputs, run_track, track_with
+from agrumi.fusion import ImuSamples
+from agrumi.fusion_rl import RlOptions, fuse_rl
+from agrumi.track import METHODS, load_track_inputs, measurements, run_track, track_with
 
 
 def prepare(root: Path, preset: str) -> Path:
@@ -99,7 +103,37 @@ def report(root: Path, repeat: int) -> None:
     print("|---" * 8 + "|")
     for method in methods:
         print(errors(track_with(inputs, known, method), truth, blackouts))
+    rl_variants(inputs, known, truth)
     print()
+
+
+def rl_variants(inputs, known: dict, truth) -> None:
+    """What robot_localization's choices cost: its gate, the omega x v term, and
+    how its error grows with the time since the last pose."""
+    meas = measurements(inputs.cameras, known)
+    imu = ImuSamples(inputs.imu.t - known["imu"]["time_offset_s"], inputs.imu.gyro, inputs.imu.accel)
+    t = inputs.frame_times
+    print("\n## rl variants, true clock offsets\n")
+    print("| variant | position RMSE (mm) | max (mm) | rotation RMSE (deg) | poses used / gated |")
+    print("|---|---|---|---|---|")
+    for name, opt in (("pose gate 4.74 sigmas (agrumi's rl)", RlOptions()),
+                      ("no gate (robot_localization's default)", RlOptions(pose_rejection_sigmas=np.inf)),
+                      ("gate, with the omega x v term added", RlOptions(omega_cross_v=True))):
+        f = fuse_rl(imu, meas, t, inputs.T_imu_cam, inputs.noise, opt)
+        T = np.tile(np.eye(4), (len(t), 1, 1))
+        T[:, :3, 3], T[:, :3, :3] = f.p, f.R
+        ep, er, _, inside = trajectory_errors(t, T, *truth)
+        print(f"| {name} | {np.sqrt(np.mean(ep ** 2)) * 1e3:.2f} | {ep.max() * 1e3:.1f} | {np.sqrt(np.mean(er ** 2)):.3f} | "
+              f"{f.accepted} / {f.rejected} |")
+        if name.startswith("pose gate"):
+            since = f.since_update[inside]
+            bins = [(0, 0.05), (0.05, 0.2), (0.2, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, np.inf)]
+            parts = [f"{a:g}-{b:g} s: {np.sqrt(np.mean(ep[(since >= a) & (since < b)] ** 2)) * 1e3:.1f} mm "
+                     f"({int(((since >= a) & (since < b)).sum())} frames)" for a, b in bins if ((since >= a) & (since < b)).any()]
+            gaps = np.diff(meas.t)
+            by_since = ("\nrl's position RMSE by time since the last pose: " + "; ".join(parts)
+                           + f". Gaps between poses over 0.2 s: {np.round(gaps[gaps > 0.2], 2).tolist()} s.\n")
+    print(by_since)
 
 
 def main() -> None:
