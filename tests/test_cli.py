@@ -68,3 +68,7 @@ def test_demo_reports_the_session_it_made(demo_result):
     assert len(demo_result.tasks) == 2 and demo_result.tasks[0]["start_time"] == 0.0
     assert demo_result.stages[:2] == ["simulate", "load session"]
     assert demo_result.simulation.onboard_frames == len(read_tum(demo_result.session / "groundtruth/trajectory.tum")[0])
+    assert demo_result.stages[-2:] == ["track", "evaluate"]
+    ev = demo_result.evaluation
+    assert set(ev.methods) == {"smoother", "eskf", "rl", "markers"} and len(ev.methods["smoother"]["tasks"]) == 2
+    assert (demo_result.session / "output/figures/errors.png").is_file()

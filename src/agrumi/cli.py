@@ -277,6 +277,85 @@ def fuse(
     out.print(f"Wrote {len(r.t)} poses to " + ", ".join(str(p) for p in r.outputs))
 
 
+def _stats_table(title: str, res: dict) -> Table:
+    table = Table(title=title)
+    for col in ("", "rmse", "mean", "median", "std", "min", "max"):
+        table.add_column(col, justify="right")
+    for key, label, scale in (("translation_m", "translation (mm)", 1e3), ("rotation_deg", "rotation (deg)", 1.0)):
+        st = res[key]
+        table.add_row(label, *(f"{st[k] * scale:.4f}" for k in ("rmse", "mean", "median", "std", "min", "max")))
+    return table
+
+
+@app.command()
+def ape(
+    ref: Path = typer.Argument(..., help="Reference trajectory (motion capture, ground truth)."),
+    est: Path = typer.Argument(..., help="Estimated trajectory."),
+    format: str = typer.Option("tum", "--format", help="tum, euroc, umi (camera_trajectory.csv) or motive (OptiTrack CSV)."),
+    est_format: Optional[str] = typer.Option(None, help="The estimate's format, if it differs from --format."),
+    align: str = typer.Option("se3", help="se3 (Umeyama), sim3 (with scale, monocular SLAM) or none."),
+    max_diff: float = typer.Option(0.01, help="Largest time difference (s) of associated poses."),
+    sync: str = typer.Option("nearest", help="nearest (evo's association) or interpolate (the reference read at the estimate's instants)."),
+    offset: Optional[float] = typer.Option(0.0, help="Added to the estimate's times (s)."),
+    estimate_offset: bool = typer.Option(False, "--estimate-offset", help="Estimate the offset from the angular speeds instead."),
+    body: Optional[str] = typer.Option(None, help="Motive: the rigid body's name (needed when the file has several)."),
+    json: Optional[Path] = typer.Option(None, "--json", help="Also write the figures to this JSON file."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Absolute pose error of one trajectory against another (evo's numbers)."""
+    from .evaluate import run_ape
+
+    r = _run(quiet, run_ape, ref, est, ref_format=format, est_format=est_format, alignment=align, max_diff=max_diff,
+             offset=None if estimate_offset else offset, body=body, sync=sync, json_path=json)
+    if quiet:
+        return
+    out.print(f"{r['matched']} of {r['estimate_poses']} estimated poses matched {r['reference_poses']} reference poses "
+              f"(max diff {r['max_diff_s']:g} s, offset {r['offset_s']:.4f} s); alignment {r['alignment']}"
+              + (f", scale {r['scale']:.4f}" if r["alignment"] == "sim3" else ""))
+    out.print(_stats_table("APE", r))
+    if "rpe_1s" in r:
+        out.print(_stats_table("RPE over 1 s", r["rpe_1s"]))
+
+
+@app.command()
+def evaluate(
+    session: Path = typer.Argument(..., help="Session folder (or its session.yaml)."),
+    gt: Optional[Path] = typer.Option(None, help="Reference trajectory (default: the session's groundtruth.trajectory)."),
+    gt_format: str = typer.Option("tum", help="tum, euroc, motive or umi."),
+    gt_body: Optional[str] = typer.Option(None, help="Motive: the gripper's rigid body."),
+    gt_offset: float = typer.Option(0.0, help="Added to the reference's times to put them on the session clock (s)."),
+    hand_eye: Optional[str] = typer.Option(None, help="The on-board camera's pose in the mocap rigid body: x,y,z,qx,qy,qz,qw, or 'estimate'."),
+    orbslam: Optional[Path] = typer.Option(None, help="UMI's ORB-SLAM3 camera_trajectory.csv of the on-board video."),
+    orbslam_offset: Optional[float] = typer.Option(0.0, help="Added to its timestamps (s); see --estimate-orbslam-offset."),
+    estimate_orbslam_offset: bool = typer.Option(False, "--estimate-orbslam-offset", help="Estimate it from the angular speeds."),
+    estimate: list[str] = typer.Option([], help="Another estimate: NAME=FILE or NAME=FILE:FORMAT (repeatable)."),
+    align: str = typer.Option("se3", help="Alignment of ORB-SLAM3 and the other estimates (agrumi's own: none)."),
+    max_diff: float = typer.Option(0.01, help="Largest time difference (s) of associated poses."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Every method per task and over the session against the reference: output/evaluation.json and output/figures/."""
+    from .evaluate import markdown_table, run_evaluate
+
+    extra = {}
+    try:
+        T = (hand_eye if hand_eye == "estimate" else _pose7(hand_eye, "--hand-eye")) if hand_eye else None
+        for e in estimate:
+            name, sep, rest = e.partition("=")
+            if not sep or not name or not rest:
+                raise AgrumiError(f"--estimate: expected NAME=FILE or NAME=FILE:FORMAT, got '{e}'")
+            path, _, fmt = rest.rpartition(":") if rest.rsplit(":", 1)[-1] in ("tum", "euroc", "umi", "motive") else (rest, "", "tum")
+            extra[name] = (path, fmt or "tum")
+    except AgrumiError as e:
+        _fail(e)
+    r = _run(quiet, run_evaluate, session, gt=gt, gt_format=gt_format, gt_body=gt_body, T_body_cam=T, gt_offset=gt_offset,
+             orbslam=orbslam, orbslam_offset=None if estimate_orbslam_offset else orbslam_offset, estimates=extra,
+             alignment=align, max_diff=max_diff)
+    if quiet:
+        return
+    out.print(markdown_table(r), markup=False, highlight=False)
+    out.print("Wrote " + ", ".join(str(p) for p in r.outputs))
+
+
 @app.command()
 def demo(
     out_dir: Path = typer.Argument(Path("agrumi-demo"), help="Folder for the demo session."),
@@ -315,4 +394,9 @@ def demo(
         for m, (pr, pm, rr, rm) in r.track_errors.items():
             table.add_row(m, f"{pr * 1e3:.1f}", f"{pm * 1e3:.1f}", f"{rr:.2f}", f"{rm:.2f}")
         out.print(table)
+    if r.evaluation is not None:
+        from .evaluate import markdown_table
+
+        out.print("Per task (agrumi evaluate; figures in output/figures/):")
+        out.print(markdown_table(r.evaluation), markup=False, highlight=False)
     out.print("Stages run: " + ", ".join(r.stages))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from .errors import InputError
 from .geometry import rotation_angle_deg
 
 
@@ -75,3 +76,143 @@ def aligned_errors(p: np.ndarray, R: np.ndarray, p_true: np.ndarray, R_true: np.
     Ra, ta, _ = umeyama(p, p_true)
     ep, er, _ = pose_errors(p @ Ra.T + ta, Ra @ R, p_true, R_true)
     return ep, er
+
+
+# -- trajectory metrics (agrumi evaluate / ape), evo's definitions ---------------------------
+def associate(t_ref: np.ndarray, t_est: np.ndarray, max_diff: float = 0.01, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i_ref, i_est) of nearest timestamps within ``max_diff``,
+    with ``offset`` added to the estimate's times. As evo's
+    ``associate_trajectories``: each pose of the shorter trajectory takes the
+    nearest pose of the longer one (ties to the earlier), so the figures agree."""
+    est_longer = len(t_est) > len(t_ref)
+    base, other = (t_ref, t_est + offset) if est_longer else (t_est + offset, t_ref)
+    if np.any(np.diff(other) < 0):
+        raise InputError("associate: timestamps must not go backwards")
+    k = np.clip(np.searchsorted(other, base, side="right"), 0, len(other) - 1)
+    ub = other[k] - base
+    lb = np.where(k > 0, base - other[np.maximum(k - 1, 0)], np.inf)
+    use_ub = (ub <= max_diff) & (ub < lb)
+    use_lb = ~use_ub & (lb <= max_diff) & (lb <= ub)
+    inside = (base >= other[0] - max_diff) & (base <= other[-1] + max_diff)
+    keep = (use_ub | use_lb) & inside
+    i_base = np.flatnonzero(keep)
+    i_other = np.where(use_ub, k, k - 1)[keep]
+    return (i_base, i_other) if est_longer else (i_other, i_base)
+
+
+def error_stats(e: np.ndarray) -> dict[str, float]:
+    """evo's statistics of an error vector."""
+    e = np.asarray(e, float)
+    return {"rmse": float(np.sqrt(np.mean(e ** 2))), "mean": float(np.mean(e)), "median": float(np.median(e)),
+            "std": float(np.std(e)), "min": float(np.min(e)), "max": float(np.max(e)), "sse": float(np.sum(e ** 2)),
+            "n": int(len(e))}
+
+
+def align(p_est: np.ndarray, p_ref: np.ndarray, method: str = "se3") -> tuple[np.ndarray, np.ndarray, float]:
+    """(R, t, s) that map the estimate onto the reference: ``se3``, ``sim3``
+    (monocular SLAM's unknown scale) or ``none``."""
+    if method == "none":
+        return np.eye(3), np.zeros(3), 1.0
+    if method not in ("se3", "sim3"):
+        raise InputError(f"--align: '{method}' is not one of se3, sim3, none")
+    return umeyama(p_est, p_ref, with_scale=method == "sim3")
+
+
+def ape(p_ref: np.ndarray, R_ref: np.ndarray, p_est: np.ndarray, R_est: np.ndarray, alignment: str = "se3") -> dict:
+    """Absolute pose error of associated poses after the alignment: per-pose
+    translation error (m) and rotation angle (deg) of T_ref^-1 T_est, with
+    their statistics and the alignment used."""
+    Ra, ta, s = align(p_est, p_ref, alignment)
+    p = s * p_est @ Ra.T + ta
+    R = Ra @ R_est
+    et = np.linalg.norm(p - p_ref, axis=1)
+    er = rotation_angle_deg(R_ref, R)
+    return {"translation_m": et, "rotation_deg": er, "stats_translation_m": error_stats(et),
+            "stats_rotation_deg": error_stats(er), "alignment": {"R": Ra, "t": ta, "scale": s, "method": alignment},
+            "p_aligned": p, "R_aligned": R}
+
+
+def rpe(t: np.ndarray, p_ref: np.ndarray, R_ref: np.ndarray, p_est: np.ndarray, R_est: np.ndarray,
+        delta_s: float = 1.0, tol_s: float = 0.05) -> dict:
+    """Relative pose error over ``delta_s``: for every pose i, the pose j
+    nearest to t_i + delta_s (within ``tol_s``); the translation (m) and angle
+    (deg) of (T_ref,i^-1 T_ref,j)^-1 (T_est,i^-1 T_est,j). No alignment needed."""
+    j = np.clip(np.searchsorted(t, t + delta_s), 1, len(t) - 1)
+    j = np.where(np.abs(t[j - 1] - t - delta_s) < np.abs(t[j] - t - delta_s), j - 1, j)
+    ok = (np.abs(t[j] - t - delta_s) <= tol_s) & (j > np.arange(len(t)))
+    i, j = np.flatnonzero(ok), j[ok]
+    if len(i) == 0:
+        raise InputError(f"rpe: no pose pairs {delta_s:g} s apart (within {tol_s:g} s)")
+
+    def rel(p, R):
+        Rt = np.swapaxes(R[i], 1, 2)
+        return np.einsum("nij,nj->ni", Rt, p[j] - p[i]), Rt @ R[j]
+
+    dp_r, dR_r = rel(p_ref, R_ref)
+    dp_e, dR_e = rel(p_est, R_est)
+    E_R = np.swapaxes(dR_r, 1, 2) @ dR_e
+    E_t = np.einsum("nji,nj->ni", dR_r, dp_e - dp_r)
+    et, er = np.linalg.norm(E_t, axis=1), np.degrees(Rotation.from_matrix(E_R).magnitude())
+    return {"t": t[i], "translation_m": et, "rotation_deg": er, "stats_translation_m": error_stats(et),
+            "stats_rotation_deg": error_stats(er)}
+
+
+def angular_speed(t: np.ndarray, R: np.ndarray, rate_hz: float = 100.0, window_s: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """The angular speed (rad/s) of a rotation track on a uniform grid, from
+    rotations ``window_s`` apart (a longer window averages the pose noise down)."""
+    tg = np.arange(t[0], t[-1], 1.0 / rate_hz)
+    Rg = Slerp(t, Rotation.from_matrix(R))(tg)
+    lag = max(1, int(round(window_s * rate_hz)))
+    w = (Rg[:-lag].inv() * Rg[lag:]).magnitude() / (lag / rate_hz)
+    return tg[:-lag] + 0.5 * lag / rate_hz, w
+
+
+def estimate_offset(t_ref: np.ndarray, R_ref: np.ndarray, t_est: np.ndarray, R_est: np.ndarray,
+                    max_offset_s: float = 2.0, rate_hz: float = 100.0) -> float:
+    """The offset o with t_ref = t_est + o, by correlating the two angular speeds
+    (frame independent, so no alignment is needed first): over +-``max_offset_s``
+    on the grid step, then on 0.5 ms steps around the peak, and a parabola."""
+    ta, wa = angular_speed(t_ref, R_ref, rate_hz)
+    tb, wb = angular_speed(t_est, R_est, rate_hz)
+
+    def score(o: float) -> float:
+        wb_at = np.interp(ta, tb + o, wb, left=np.nan, right=np.nan)
+        m = np.isfinite(wb_at)
+        if m.sum() < 0.2 * len(ta):
+            return -np.inf
+        a, b = wa[m] - wa[m].mean(), wb_at[m] - wb_at[m].mean()
+        return float(a @ b / np.sqrt((a @ a) * (b @ b) + 1e-300))
+
+    step = 1.0 / rate_hz
+    coarse = np.arange(-max_offset_s, max_offset_s + step / 2, step)
+    sc = np.array([score(o) for o in coarse])
+    if not np.isfinite(sc).any():
+        raise InputError("time offset: the trajectories do not overlap enough in time to correlate")
+    fine = coarse[int(np.argmax(sc))] + np.arange(-1.5 * step, 1.5 * step + 1e-9, 5e-4)
+    sf = np.array([score(o) for o in fine])
+    k = int(np.argmax(sf))
+    if 0 < k < len(fine) - 1 and np.all(np.isfinite(sf[k - 1:k + 2])):
+        y0, y1, y2 = sf[k - 1:k + 2]
+        d = y0 - 2 * y1 + y2
+        if d < 0:
+            return float(fine[k] + 0.5 * (y0 - y2) / d * 5e-4)
+    return float(fine[k])
+
+
+def estimate_hand_eye(p_ref: np.ndarray, R_ref: np.ndarray, p_est: np.ndarray, R_est: np.ndarray, step: int = 10) -> np.ndarray:
+    """T_body_cam (4x4): the estimated frame (the camera) in the reference's
+    rigid body (the mocap markers), from associated poses whose worlds differ
+    (AX = XB; OpenCV's Park-Martin solver on every ``step``-th pose pair)."""
+    import cv2
+
+    k = np.arange(0, len(p_ref), step)
+    if len(k) < 3:
+        raise InputError(f"hand-eye: {len(k)} pose pairs; at least 3 that rotate about different axes are needed")
+    # cv2's terms: gripper2base = the body in the mocap world; target2cam = the estimate's world in the camera
+    R_tc = np.swapaxes(R_est[k], 1, 2)
+    t_tc = -np.einsum("nij,nj->ni", R_tc, p_est[k])
+    R, t = cv2.calibrateHandEye(list(R_ref[k]), list(p_ref[k].reshape(-1, 3, 1)), list(R_tc), list(t_tc.reshape(-1, 3, 1)),
+                                method=cv2.CALIB_HAND_EYE_PARK)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t.ravel()
+    return T

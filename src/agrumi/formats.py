@@ -12,6 +12,7 @@ import datetime as _dt
 import json
 import os
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -343,6 +344,150 @@ def read_csv(path: str | Path, required: list[str]) -> dict[str, np.ndarray]:
     except ValueError as e:
         raise FormatError(f"{path}: not a numeric CSV ({e})") from None
     return {name: a[:, i] for i, name in enumerate(header)}
+
+
+# -- trajectories from other tools (agrumi evaluate / ape) ---------------------------------
+TRAJECTORY_FORMATS = ("tum", "euroc", "umi", "motive")
+
+
+def read_euroc_groundtruth(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """EuRoC's ground-truth CSV (``#timestamp [ns], p_RS_R_x [m], p_RS_R_y,
+    p_RS_R_z, q_RS_w, q_RS_x, q_RS_y, q_RS_z, ...``): (t s, xyz, quat xyzw)."""
+    path = Path(path)
+    t, rows = [], []
+    for i, line in enumerate(_read_text(path).splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        parts = [x.strip() for x in s.split(",")]
+        if len(parts) < 8:
+            raise FormatError(f"{path}: line {i}: expected at least 8 fields 'ns, px, py, pz, qw, qx, qy, qz', got {len(parts)}")
+        try:
+            t.append(int(parts[0]))
+            rows.append([float(x) for x in parts[1:8]])
+        except ValueError:
+            raise FormatError(f"{path}: line {i}: not a number in {s[:80]!r} (the timestamp must be integer nanoseconds)") from None
+    if not rows:
+        raise FormatError(f"{path}: no poses")
+    a = np.array(rows)
+    q = a[:, [4, 5, 6, 3]]  # wxyz -> xyzw
+    return np.array(t, dtype=np.int64) * 1e-9, a[:, 0:3], q
+
+
+@dataclass(frozen=True)
+class MotiveTake:
+    """A rigid body from a Motive CSV export: time since the take's first
+    frame (s), position (m) and quaternion (xyzw), and the header's fields."""
+
+    t: np.ndarray
+    xyz: np.ndarray
+    quat_xyzw: np.ndarray
+    body: str
+    frame_rate_hz: float
+    start_time: str
+    header: dict
+
+
+_MOTIVE_UNITS = {"meters": 1.0, "centimeters": 0.01, "millimeters": 0.001}
+
+
+def read_motive_csv(path: str | Path, body: str | None = None) -> MotiveTake:
+    """OptiTrack Motive's CSV export (format 1.2x): the header line of
+    key,value pairs, then the Type / Name / ID / Rotation-Position label rows
+    and ``Frame,Time (Seconds),X,Y,Z,W,X,Y,Z,...``. Frames where the rigid
+    body was not tracked (empty cells) are left out."""
+    import csv
+
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            rows = list(csv.reader(fh))
+    except FileNotFoundError:
+        raise FormatError(f"{path}: file not found") from None
+    if not rows or not rows[0] or rows[0][0] != "Format Version":
+        raise FormatError(f"{path}: line 1: expected Motive's header 'Format Version,...'")
+    head = rows[0]
+    header = {head[i].strip(): head[i + 1].strip() for i in range(0, len(head) - 1, 2) if head[i].strip()}
+    if header.get("Rotation Type", "Quaternion") != "Quaternion":
+        raise FormatError(f"{path}: line 1: 'Rotation Type' is {header['Rotation Type']!r}; export with Quaternion")
+    units = header.get("Length Units", "Meters").lower()
+    if units not in _MOTIVE_UNITS:
+        raise FormatError(f"{path}: line 1: 'Length Units' {header.get('Length Units')!r} is not one of Meters, Centimeters, Millimeters")
+    try:
+        rate = float(header.get("Export Frame Rate", header.get("Capture Frame Rate", "nan")))
+    except ValueError:
+        raise FormatError(f"{path}: line 1: 'Export Frame Rate' is not a number") from None
+    start = next((k for k, r in enumerate(rows) if r and r[0].strip() == "Frame"), None)
+    if start is None or start < 2:
+        raise FormatError(f"{path}: no 'Frame,Time (Seconds),...' column row")
+    labels = rows[1:start]
+
+    def label_row(name: str) -> list[str]:
+        for r in labels:
+            cells = [c.strip() for c in r]
+            if name in cells[:2]:
+                return cells
+        return []
+
+    types, names, kinds = label_row("Type"), label_row("Name"), labels[-1]
+    if not types:  # older exports leave the row label out: the row that holds "Rigid Body"
+        types = next(([c.strip() for c in r] for r in labels if "Rigid Body" in r), [])
+        names = labels[labels.index(next(r for r in labels if "Rigid Body" in r)) + 1] if types else []
+    cols = rows[start]
+    bodies = sorted({names[i] for i in range(len(types)) if types[i] == "Rigid Body" and i < len(names)})
+    if not bodies:
+        raise FormatError(f"{path}: no 'Rigid Body' columns (export the rigid bodies, with quaternions)")
+    if body is None:
+        if len(bodies) > 1:
+            raise FormatError(f"{path}: {len(bodies)} rigid bodies ({', '.join(bodies)}); choose one")
+        body = bodies[0]
+    elif body not in bodies:
+        raise FormatError(f"{path}: no rigid body {body!r}; the file has {', '.join(bodies)}")
+
+    def col(kind: str, axis: str) -> int:
+        for i in range(len(cols)):
+            if i < len(types) and types[i] == "Rigid Body" and names[i] == body and kinds[i].strip() == kind and cols[i].strip() == axis:
+                return i
+        raise FormatError(f"{path}: rigid body {body!r} has no {kind} {axis} column")
+
+    idx = [col("Position", a) for a in "XYZ"] + [col("Rotation", a) for a in "XYZW"]
+    t, vals = [], []
+    for k, r in enumerate(rows[start + 1:], start=start + 2):
+        if not r or not "".join(r).strip():
+            continue
+        cells = [r[i].strip() if i < len(r) else "" for i in idx]
+        if "" in cells:
+            continue  # not tracked in this frame
+        try:
+            t.append(float(r[1]))
+            vals.append([float(c) for c in cells])
+        except (ValueError, IndexError):
+            raise FormatError(f"{path}: line {k}: not a number in the time or {body!r}'s pose") from None
+    if not vals:
+        raise FormatError(f"{path}: rigid body {body!r} is never tracked")
+    a = np.array(vals)
+    q = check_unit_quaternions(path, a[:, 3:7], start + 2)
+    return MotiveTake(np.array(t), a[:, 0:3] * _MOTIVE_UNITS[units], q, body, rate, header.get("Capture Start Time", ""), header)
+
+
+def read_trajectory(path: str | Path, fmt: str = "tum", body: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, xyz, quat_xyzw) of a trajectory in one of TRAJECTORY_FORMATS. For
+    ``umi`` the lost rows are left out and t is the CSV's timestamp."""
+    if fmt == "tum":
+        return read_tum(path)
+    if fmt == "euroc":
+        return read_euroc_groundtruth(path)
+    if fmt == "motive":
+        m = read_motive_csv(path, body)
+        return m.t, m.xyz, m.quat_xyzw
+    if fmt == "umi":
+        d = read_umi_camera_trajectory(path)
+        ok = ~d["is_lost"]
+        if not ok.any():
+            raise FormatError(f"{path}: every row is lost")
+        q = np.stack([d["q_x"], d["q_y"], d["q_z"], d["q_w"]], axis=1)[ok]
+        return d["timestamp"][ok], np.stack([d["x"], d["y"], d["z"]], axis=1)[ok], q
+    raise FormatError(f"{path}: format '{fmt}' is not one of {', '.join(TRAJECTORY_FORMATS)}")
 
 
 # -- agrumi fuse's inputs: any IMU, any pose source ------------------------------------------

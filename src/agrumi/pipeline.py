@@ -27,6 +27,7 @@ class DemoResult:
     localize_errors: str = ""
     #: {method: (position RMSE m, max m, rotation RMSE deg, max deg)}
     track_errors: dict = field(default_factory=dict)
+    evaluation: object | None = None  # evaluate.EvaluationResult: per task
 
 
 def _is_agrumi_session(path: Path) -> bool:
@@ -93,6 +94,11 @@ def run_demo(
             result.track_errors[method] = track_errors(session, tr)
     progress("track", len(METHODS), len(METHODS))
     stages.append("track")
+    if gt and gt.trajectory:
+        from .evaluate import run_evaluate
+
+        result.evaluation = run_evaluate(out, progress=progress)
+        stages.append("evaluate")
     return result
 
 
