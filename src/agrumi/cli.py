@@ -357,6 +357,27 @@ def evaluate(
 
 
 @app.command()
+def imu(
+    video: Path = typer.Argument(..., help="A GoPro MP4 with its GPMF telemetry."),
+    output: Path = typer.Option(Path("imu_data.json"), "--output", "-o", help="UMI's imu_data.json."),
+    csv: Optional[Path] = typer.Option(None, "--csv", help="Also a CSV t,wx,wy,wz,ax,ay,az (what 'agrumi fuse' reads)."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """The GoPro's accelerometer and gyroscope on the video clock (t = 0 at the first frame)."""
+    from .gopro import run_imu
+
+    g = _run(quiet, run_imu, video, output, csv)
+    if quiet:
+        return
+    out.print(f"{g.camera}, serial {g.serial or 'unknown'}, start {g.start_time.isoformat() if g.start_time else 'unknown'}; "
+              f"video {g.fps:.3f} fps; timing from {'STMP' if g.timing == 'stmp' else 'a linear fit of the payload times'}")
+    for key, name in (("ACCL", "accelerometer"), ("GYRO", "gyroscope")):
+        s = g.imu.accel if key == "ACCL" else g.imu.gyro
+        out.print(f"{name}: {g.n_samples[key]} samples, {g.rates_hz[key]:.3f} Hz, {s.t_s[0]:.4f} to {s.t_s[-1]:.4f} s")
+    out.print(f"Wrote {output}" + (f" and {csv}" if csv else ""))
+
+
+@app.command()
 def demo(
     out_dir: Path = typer.Argument(Path("agrumi-demo"), help="Folder for the demo session."),
     preset: str = typer.Option("paper", help="Simulator preset."),

@@ -189,7 +189,7 @@ def write_pinhole_intrinsics(path: str | Path, cam: PinholeCamera) -> None:
 
 
 # -- IMU: gopro-telemetry layout (UMI's imu_data.json) ---------------------------------
-def write_imu_json(path: str | Path, imu: ImuData, fps: float, start: _dt.datetime) -> None:
+def write_imu_json(path: str | Path, imu: ImuData, fps: float, start: _dt.datetime, device: str = "agrumi simulator") -> None:
     """``imu_data.json`` as gopro-telemetry writes it and UMI's ORB-SLAM3 reads it:
     ``["1"]["streams"]["ACCL"|"GYRO"]["samples"][i] = {value, cts (ms), date}``."""
 
@@ -210,7 +210,7 @@ def write_imu_json(path: str | Path, imu: ImuData, fps: float, start: _dt.dateti
                 "ACCL": stream(imu.accel, "Accelerometer", "m/s2"),
                 "GYRO": stream(imu.gyro, "Gyroscope", "rad/s"),
             },
-            "device name": "agrumi simulator",
+            "device name": device,
         },
         "frames/second": fps,
     }

@@ -77,3 +77,30 @@ UMI_GOPRO_T_IMU_CAM = np.array(
         [0.0, 0.0, 0.0, 1.0],
     ]
 )
+
+
+# -- GoPro GPMF timing (GoPro's gpmf-parser, GPMF_utils.c GetGPMFSampleRate) ---------------
+def gpmf_linear_timing(counts: np.ndarray, payload_end_s: np.ndarray) -> tuple[float, float]:
+    """(time of the first sample, rate) for a stream without STMP (HERO5-7):
+    GoPro's precise method, the least-squares line through (payload end time,
+    samples so far), the first sample where that line crosses zero."""
+    y = np.cumsum(counts).astype(float)
+    x = np.asarray(payload_end_s, float)
+    mx, my = x.mean(), y.mean()
+    rate = float(np.sum((x - mx) * (y - my)) / np.sum((x - mx) ** 2))
+    intercept = my - rate * mx
+    return -intercept / rate, rate
+
+
+def gpmf_stmp_times(counts: np.ndarray, stmp_s: np.ndarray) -> np.ndarray:
+    """Sample times from each payload's STMP (the time of its first sample),
+    the samples spread evenly up to the next payload's STMP; the last payload
+    at the mean rate of the others (HERO8 and later, MAX)."""
+    counts = np.asarray(counts, int)
+    stmp_s = np.asarray(stmp_s, float)
+    if len(counts) > 1:
+        rate_last = float(np.sum(counts[:-1]) / (stmp_s[-1] - stmp_s[0]))
+    else:
+        raise ValueError("gpmf_stmp_times: at least two payloads are needed")
+    ends = np.append(stmp_s[1:], stmp_s[-1] + counts[-1] / rate_last)
+    return np.concatenate([s + (e - s) * np.arange(n) / n for s, e, n in zip(stmp_s, ends, counts)])

@@ -1,0 +1,164 @@
+"""GoPro MP4 telemetry (GPMF) in: the IMU on the video clock, and what the
+camera says about itself.
+
+telemetry-parser reads the GPMF payloads (values, SCAL, the MTRX axis remap,
+STMP); PyAV reads the MP4 sample table of the "GoPro MET" track, which holds
+each payload's time. telemetry-parser's own ``normalized_imu()`` timestamps
+are not used: on HERO5 they give the accelerometer the gyro's times (up to
+0.7 s off), and on STMP cameras they start at the first IMU sample instead of
+the first video frame. Instead (GoPro's gpmf-parser, ``GetGPMFSampleRate``):
+
+- with STMP (HERO8 and later, MAX): each payload's STMP is the time of its
+  first sample; the samples are spread evenly up to the next payload's; the
+  STMP of the first payload's exposure stream (SHUT) is video time zero;
+- without STMP (HERO5-7): the least-squares line through each payload's end
+  time against the samples counted so far.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FormatError
+from .imu import ImuData, ImuStream, gpmf_linear_timing, gpmf_stmp_times
+
+STREAMS = {"ACCL": "Accelerometer", "GYRO": "Gyroscope"}
+
+
+@dataclass
+class GoproTelemetry:
+    imu: ImuData  # on the video clock: t = 0 at the first video frame
+    camera: str
+    serial: str | None
+    start_time: _dt.datetime | None  # the MP4 creation date with the timecode's time of day, as UMI computes it
+    fps: float
+    timing: str  # "stmp" or "linear fit"
+    rates_hz: dict = field(default_factory=dict)
+    n_samples: dict = field(default_factory=dict)
+
+
+def _met_packets(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict, dict]:
+    """(payload start s, payload end s, video fps, container metadata, video stream metadata)."""
+    import av
+
+    try:
+        c = av.open(str(path))
+    except (av.error.FileNotFoundError, FileNotFoundError):
+        raise FormatError(f"{path}: file not found") from None
+    except av.error.InvalidDataError:
+        raise FormatError(f"{path}: not a readable MP4") from None
+    with c:
+        met = [s for s in c.streams if s.type == "data" and s.metadata.get("handler_name", "").strip() == "GoPro MET"]
+        if not met:
+            raise FormatError(f"{path}: no 'GoPro MET' track (GPMF telemetry) found; expected a GoPro MP4 with its telemetry")
+        s = met[0]
+        tb = float(s.time_base)
+        pk = [(p.pts, p.duration) for p in c.demux(s) if p.pts is not None and p.size > 0]
+        v = c.streams.video[0] if c.streams.video else None
+        fps = float(v.average_rate) if v is not None and v.average_rate else float("nan")
+        meta, vmeta = dict(c.metadata), dict(v.metadata) if v is not None else {}
+    a = np.array(pk, float)
+    return a[:, 0] * tb, (a[:, 0] + a[:, 1]) * tb, fps, meta, vmeta
+
+
+def start_time(meta: dict, vmeta: dict, fps: float) -> _dt.datetime | None:
+    """UMI's start time: the creation date, with the time of day from the
+    timecode track (HH:MM:SS:FF, the frames at the video's rate) when there is one."""
+    created = meta.get("creation_time") or vmeta.get("creation_time")
+    if not created:
+        return None
+    d = _dt.datetime.fromisoformat(created.replace("Z", "+00:00"))
+    tc = vmeta.get("timecode")
+    if tc:
+        hh, mm, ss, ff = (int(x) for x in tc.replace(";", ":").split(":")[:4])
+        d = d.replace(hour=hh, minute=mm, second=ss, microsecond=0) + _dt.timedelta(seconds=ff / fps if fps > 0 else 0.0)
+    return d
+
+
+def read_gopro_telemetry(path: str | Path) -> GoproTelemetry:
+    """The accelerometer and gyroscope of a GoPro MP4 on its video clock, scaled
+    (SCAL) and remapped (MTRX) as GoPro's own parser gives them."""
+    import telemetry_parser
+
+    path = Path(path)
+    t_in, t_out, fps, meta, vmeta = _met_packets(path)
+    try:
+        parser = telemetry_parser.Parser(str(path))
+        entries = parser.telemetry()
+    except Exception as e:  # the Rust parser raises plain exceptions
+        raise FormatError(f"{path}: telemetry-parser could not read the GPMF track ({e})") from None
+    payloads = [e for e in entries if any(k in e for k in STREAMS.values())]
+    if len(payloads) != len(t_in):
+        raise FormatError(f"{path}: {len(payloads)} GPMF payloads with IMU data but {len(t_in)} 'GoPro MET' samples in the MP4")
+    serial = next((str(e["Default"].get("0x4341534e")) for e in entries if "Default" in e and "0x4341534e" in e["Default"]), None)
+    streams, rates, counts_out, timing = {}, {}, {}, "linear fit"
+    base = None
+    for key, name in STREAMS.items():
+        vals, counts, stmp = [], [], []
+        for p in payloads:
+            d = p.get(name)
+            if not d or not d.get("Data"):
+                counts.append(0)
+                stmp.append(np.nan)
+                continue
+            raw = np.array([[s["x"], s["y"], s["z"]] for s in d["Data"]], float)
+            scale = d.get("Scale", 1)
+            v = raw / np.asarray(scale, float)
+            if d.get("Matrix"):
+                v = v @ np.asarray(d["Matrix"][0], float).reshape(3, 3).T  # MTRX: camera axes from sensor axes
+            vals.append(v)
+            counts.append(len(raw))
+            stmp.append(d["TimestampUs"] * 1e-6 if "TimestampUs" in d else np.nan)
+        counts, stmp = np.array(counts), np.array(stmp)
+        if counts.sum() == 0:
+            raise FormatError(f"{path}: the GPMF track has no {key} ({name}) samples")
+        has = counts > 0
+        if np.isfinite(stmp[has]).all() and has.sum() > 1:
+            timing = "stmp"
+            if base is None:
+                # video time zero: the STMP of the first payload's exposure (SHUT) stream
+                shut = payloads[0].get("Exposure", {}).get("TimestampUs")
+                base = shut * 1e-6 if shut is not None else stmp[has][0]
+            t = gpmf_stmp_times(counts[has], stmp[has]) - base
+        else:
+            first, rate = gpmf_linear_timing(counts[has], t_out[has])
+            t = first + np.arange(int(counts.sum())) / rate
+        streams[key] = ImuStream(t, np.concatenate(vals))
+        rates[key] = streams[key].rate_hz
+        counts_out[key] = int(len(t))
+    maker, model = str(parser.camera or ""), str(parser.model or "")
+    camera = model if model.startswith(maker) else f"{maker} {model}".strip()
+    return GoproTelemetry(ImuData(accel=streams["ACCL"], gyro=streams["GYRO"]), camera,
+                          serial, start_time(meta, vmeta, fps), fps, timing, rates, counts_out)
+
+
+def run_imu(video: str | Path, out_json: str | Path | None = None, out_csv: str | Path | None = None,
+            progress=None) -> GoproTelemetry:
+    """``agrumi imu``: the GoPro's IMU to UMI's ``imu_data.json`` (and optionally
+    a CSV of t,wx,wy,wz,ax,ay,az at the gyro's instants, the accelerometer
+    interpolated there: the format ``agrumi fuse`` reads)."""
+    from . import formats
+
+    video = Path(video)
+    for p in (out_json, out_csv):
+        if p is not None and Path(p).resolve() == video.resolve():
+            raise FormatError(f"{p}: the output would overwrite the video; choose another path")
+    if progress:
+        progress("imu", 0, 2)
+    g = read_gopro_telemetry(video)
+    if progress:
+        progress("imu", 1, 2)
+    start = g.start_time or _dt.datetime(1970, 1, 1, tzinfo=_dt.timezone.utc)
+    if out_json is not None:
+        formats.write_imu_json(out_json, g.imu, g.fps, start, device=g.camera)
+    if out_csv is not None:
+        gy, ac = g.imu.gyro, g.imu.accel
+        acc = np.stack([np.interp(gy.t_s, ac.t_s, ac.values[:, j]) for j in range(3)], axis=1)
+        formats.write_csv(out_csv, formats.IMU_CSV_COLUMNS, np.column_stack([gy.t_s, gy.values, acc]))
+    if progress:
+        progress("imu", 2, 2)
+    return g

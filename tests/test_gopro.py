@@ -1,0 +1,68 @@
+"""agrumi imu on the real GoPro files in ../shared/data/gopro against GoPro's own
+parser (gpmfdemo), and on an MP4 without telemetry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from agrumi.cli import app
+from agrumi.errors import FormatError
+from agrumi.formats import read_csv, read_imu_json, read_json
+from agrumi.gopro import read_gopro_telemetry
+
+#: the timing the issue asks: STMP cameras within 1 ms, HERO5 (a fit) within 5 ms
+CLIPS = {"max-heromode": ("stmp", 1e-3), "karma": ("linear fit", 5e-3)}
+
+
+@pytest.mark.parametrize("clip", sorted(CLIPS))
+def test_imu_matches_gopros_parser(shared_data, clip):
+    """Sample counts exactly, values within 0.001 (the reference has 3
+    decimals), times within 1 ms (STMP) or 5 ms (HERO5) of gpmfdemo's."""
+    ref = read_json(shared_data / "gopro/reference.json")
+    g = read_gopro_telemetry(shared_data / f"gopro/{clip}.mp4")
+    timing, tol = CLIPS[clip]
+    assert g.timing == timing
+    for key, s in (("ACCL", g.imu.accel), ("GYRO", g.imu.gyro)):
+        r = ref[f"{clip}/{key}"]
+        assert len(s.t_s) == r["n"] == g.n_samples[key]
+        values = np.loadtxt(shared_data / f"gopro/gpmfdemo_{clip}_{key}.csv", delimiter=",")
+        assert np.abs(s.values - values).max() < 1e-3, key
+        t_ref = r["t0"] + np.arange(r["n"]) * (r["t1"] - r["t0"]) / r["n"]
+        assert np.abs(s.t_s - t_ref).max() < tol, (key, np.abs(s.t_s - t_ref).max())
+        assert abs(g.rates_hz[key] - r["rate_hz"]) / r["rate_hz"] < 2e-3
+    assert g.fps == pytest.approx(30000 / 1001)
+
+
+def test_camera_model_serial_and_start_time(shared_data):
+    """The MP4's creation date with the timecode's time of day (the file is
+    closed after it starts, so creation_time itself is later)."""
+    m = read_gopro_telemetry(shared_data / "gopro/max-heromode.mp4")
+    assert m.camera == "GoPro Max" and m.serial == "C3353424500199"
+    assert m.start_time.isoformat().startswith("2019-11-18T15:44:35.33")  # 15:44:35 and 10 frames at 29.97 fps
+    k = read_gopro_telemetry(shared_data / "gopro/karma.mp4")
+    assert k.camera == "GoPro HERO5 Black" and k.start_time.isoformat().startswith("2017-04-17T19:26:48.1")
+
+
+def test_cli_imu_writes_umi_json_and_csv(shared_data, tmp_path):
+    r = CliRunner().invoke(app, ["imu", str(shared_data / "gopro/karma.mp4"), "-o", str(tmp_path / "imu_data.json"),
+                                 "--csv", str(tmp_path / "imu.csv"), "--quiet"])
+    assert r.exit_code == 0 and r.output == "", r.output
+    d = read_imu_json(tmp_path / "imu_data.json")
+    assert len(d.accel.t_s) == 2397 and len(d.gyro.t_s) == 4795
+    raw = read_json(tmp_path / "imu_data.json")
+    assert raw["frames/second"] == pytest.approx(29.97, abs=0.01) and raw["1"]["device name"] == "GoPro HERO5 Black"
+    # the first accelerometer sample is 0.135 s before the first frame (19:26:48.133)
+    assert raw["1"]["streams"]["ACCL"]["samples"][0]["date"].startswith("2017-04-17T19:26:47.99")
+    c = read_csv(tmp_path / "imu.csv", ["t", "wx", "wy", "wz", "ax", "ay", "az"])
+    assert len(c["t"]) == 4795 and np.allclose(c["wx"], d.gyro.values[:, 0], atol=1e-8)
+
+
+def test_an_mp4_without_telemetry_is_a_clear_error(quick_session, tmp_path):
+    video = quick_session / "onboard/video.mp4"
+    with pytest.raises(FormatError, match=r"video.mp4: no 'GoPro MET' track"):
+        read_gopro_telemetry(video)
+    r = CliRunner().invoke(app, ["imu", str(video), "-o", str(tmp_path / "imu.json"), "--quiet"])
+    assert r.exit_code == 1 and "no 'GoPro MET' track" in r.output and len(r.output.strip().splitlines()) == 1
+    assert not (tmp_path / "imu.json").exists()
