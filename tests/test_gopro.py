@@ -66,3 +66,25 @@ def test_an_mp4_without_telemetry_is_a_clear_error(quick_session, tmp_path):
     r = CliRunner().invoke(app, ["imu", str(video), "-o", str(tmp_path / "imu.json"), "--quiet"])
     assert r.exit_code == 1 and "no 'GoPro MET' track" in r.output and len(r.output.strip().splitlines()) == 1
     assert not (tmp_path / "imu.json").exists()
+
+
+def test_raw_gpmf_stream_matches_its_golden_dump(shared_data):
+    """grass.gpmf (HERO8, raw payloads): every payload's STMP, TSMP, temperature,
+    sample count and first values as the reference parser printed them."""
+    import re
+
+    from agrumi.gopro import parse_gpmf
+
+    golden = re.findall(r"  (Accelerometer|Gyroscope) - stmp:(\d+) tsmp:(\d+)\n    Temp: ([-\d.e]+) and (\d+) values like \(([^)]*)\)",
+                        (shared_data / "gpmf-raw/grass.golden").read_text())
+    payloads = parse_gpmf((shared_data / "gpmf-raw/grass.gpmf").read_bytes())
+    ours = [(("Accelerometer" if k == "ACCL" else "Gyroscope"), p[k]) for p in payloads for k in ("ACCL", "GYRO")]
+    assert len(golden) == len(ours) == 26
+    for (name, stmp, tsmp, temp, n, first), (our_name, s) in zip(golden, ours):
+        assert name == our_name and s["stmp_us"] == int(stmp) and s["tsmp"] == int(tsmp) and len(s["values"]) == int(n)
+        assert abs(s["temperature"] - float(temp)) < 1e-5
+        assert np.allclose(s["values"][0], [float(v) for v in first.split(",")], rtol=1e-6, atol=1e-9)
+    g = read_gopro_telemetry(shared_data / "gpmf-raw/grass.gpmf")
+    n_acc = sum(len(p["ACCL"]["values"]) for p in payloads)
+    assert g.n_samples["ACCL"] == n_acc == payloads[-1]["ACCL"]["tsmp"]
+    assert np.all(np.diff(g.imu.accel.t_s) > 0) and 190 < g.rates_hz["ACCL"] < 210

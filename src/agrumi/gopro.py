@@ -85,6 +85,8 @@ def read_gopro_telemetry(path: str | Path) -> GoproTelemetry:
     import telemetry_parser
 
     path = Path(path)
+    if path.suffix.lower() == ".gpmf":
+        return _read_raw(path)
     t_in, t_out, fps, meta, vmeta = _met_packets(path)
     try:
         parser = telemetry_parser.Parser(str(path))
@@ -162,3 +164,81 @@ def run_imu(video: str | Path, out_json: str | Path | None = None, out_csv: str 
     if progress:
         progress("imu", 2, 2)
     return g
+
+
+# -- a raw GPMF stream (no MP4 around it) ---------------------------------------------------
+# telemetry-parser reads GPMF only inside an MP4, so the KLV layout (GoPro's
+# GPMF spec: 4-byte key, type char, struct size, big-endian repeat, data padded
+# to 4 bytes, type 0 = nested) is read here for the few keys the IMU needs.
+_GPMF_NUMERIC = {"b": ">i1", "B": ">u1", "s": ">i2", "S": ">u2", "l": ">i4", "L": ">u4", "f": ">f4", "d": ">f8",
+                 "j": ">i8", "J": ">u8"}
+
+
+def _klv(buf: bytes, start: int, end: int):
+    """(key, type, struct size, repeat, data start) of each KLV in buf[start:end]."""
+    k = start
+    while k + 8 <= end:
+        key = buf[k:k + 4].decode("latin-1")
+        typ, size, rep = chr(buf[k + 4]), buf[k + 5], int.from_bytes(buf[k + 6:k + 8], "big")
+        n = size * rep
+        yield key, typ, size, rep, k + 8
+        k += 8 + ((n + 3) & ~3)
+
+
+def _numbers(buf: bytes, typ: str, size: int, rep: int, at: int) -> np.ndarray:
+    dt = np.dtype(_GPMF_NUMERIC[typ])
+    return np.frombuffer(buf, dt, count=size * rep // dt.itemsize, offset=at).astype(float).reshape(rep, -1)
+
+
+def parse_gpmf(buf: bytes, source: str = "GPMF") -> list[dict]:
+    """The ACCL and GYRO streams of each DEVC payload in a raw GPMF stream:
+    [{"ACCL": {"stmp_us", "tsmp", "name", "temperature", "values" (n,3)
+    scaled by SCAL}, "GYRO": {...}}, ...], in stored axis order."""
+    payloads = []
+    for key, typ, size, rep, at in _klv(buf, 0, len(buf)):
+        if key != "DEVC" or typ != "\0":
+            raise FormatError(f"{source}: byte {at - 8}: expected a DEVC payload, found {key!r}")
+        found = {}
+        for skey, styp, ssize, srep, sat in _klv(buf, at, at + size * rep):
+            if skey != "STRM":
+                continue
+            fields, data = {}, None
+            for fkey, ftyp, fsize, frep, fat in _klv(buf, sat, sat + ssize * srep):
+                if fkey in ("ACCL", "GYRO") and ftyp in _GPMF_NUMERIC:
+                    data = (fkey, _numbers(buf, ftyp, fsize, frep, fat))
+                elif fkey == "STNM":
+                    fields["name"] = buf[fat:fat + fsize * frep].split(b"\0")[0].decode("latin-1")
+                elif fkey in ("STMP", "TSMP", "SCAL", "TMPC") and ftyp in _GPMF_NUMERIC:
+                    fields[fkey] = _numbers(buf, ftyp, fsize, frep, fat).ravel()
+            if data is not None:
+                fourcc, raw = data
+                scal = fields.get("SCAL", np.ones(1))
+                found[fourcc] = {"stmp_us": int(fields["STMP"][0]) if "STMP" in fields else None,
+                                 "tsmp": int(fields["TSMP"][0]) if "TSMP" in fields else None,
+                                 "name": fields.get("name", fourcc),
+                                 "temperature": float(fields["TMPC"][0]) if "TMPC" in fields else None,
+                                 "values": raw / (scal if len(scal) == raw.shape[1] else scal[0])}
+        payloads.append(found)
+    return payloads
+
+
+def _read_raw(path: Path) -> GoproTelemetry:
+    """A raw GPMF stream: times from STMP, t = 0 at the first payload's STMP (no
+    video to tie it to); values in the stored axis order (ORIN is not applied)."""
+    try:
+        buf = path.read_bytes()
+    except FileNotFoundError:
+        raise FormatError(f"{path}: file not found") from None
+    payloads = parse_gpmf(buf, str(path))
+    streams, rates, counts_out = {}, {}, {}
+    for key, name in STREAMS.items():
+        ps = [p[key] for p in payloads if key in p]
+        if len(ps) < 2 or any(p["stmp_us"] is None for p in ps):
+            raise FormatError(f"{path}: {key} needs STMP timestamps in at least two payloads")
+        counts = np.array([len(p["values"]) for p in ps])
+        stmp = np.array([p["stmp_us"] for p in ps], float) * 1e-6
+        t = gpmf_stmp_times(counts, stmp) - stmp[0]
+        streams[key] = ImuStream(t, np.concatenate([p["values"] for p in ps]))
+        rates[key], counts_out[key] = streams[key].rate_hz, int(counts.sum())
+    return GoproTelemetry(ImuData(accel=streams["ACCL"], gyro=streams["GYRO"]), "GoPro (raw GPMF)", None, None,
+                          float("nan"), "stmp", rates, counts_out)
