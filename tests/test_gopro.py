@@ -88,3 +88,44 @@ def test_raw_gpmf_stream_matches_its_golden_dump(shared_data):
     n_acc = sum(len(p["ACCL"]["values"]) for p in payloads)
     assert g.n_samples["ACCL"] == n_acc == payloads[-1]["ACCL"]["tsmp"]
     assert np.all(np.diff(g.imu.accel.t_s) > 0) and 190 < g.rates_hz["ACCL"] < 210
+
+
+def test_marker_sheets_print_at_true_size(tmp_path):
+    """The first sheet rendered at 300 dpi: every ArUco marker on it measures its
+    size from session.yaml within 0.3 mm, and the PDF has every marker."""
+    import cv2
+
+    from agrumi.markers import aruco_detector, detect_aruco
+    from agrumi.pipeline import printable_markers, run_markers
+    from agrumi.plots import marker_sheets
+
+    items = sorted(printable_markers(), key=lambda x: x[1])
+    assert {round(s) for _, s, _ in items} == {16, 45, 60, 160, 200}
+    n = run_markers(tmp_path / "m.pdf")
+    pdf = (tmp_path / "m.pdf").read_bytes()
+    assert pdf.startswith(b"%PDF") and pdf.count(b"/Type /Page\n") + pdf.count(b"/Type /Page ") >= n >= 2
+    marker_sheets(tmp_path / "p1.png", items, fmt="png", dpi=300)
+    img = cv2.imread(str(tmp_path / "p1.png"), cv2.IMREAD_GRAYSCALE)
+    found = detect_aruco(aruco_detector("DICT_4X4_50"), img)
+    sizes = {int(lbl.split(" id ")[1].split(",")[0]): s for _, s, lbl in items if lbl.startswith("DICT")}
+    assert len(found) >= 8, sorted(found)
+    for mid, corners in found.items():
+        side_px = np.mean(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1))
+        assert abs(side_px / 300 * 25.4 - sizes[mid]) < 0.3, (mid, side_px / 300 * 25.4, sizes[mid])
+
+
+def test_imu_data_json_uses_umis_axis_order(shared_data, tmp_path):
+    """UMI's extractor (gopro-telemetry via OpenImuCameraCalibrator) applies the
+    MAX's MTRX transposed: its first accelerometer sample is (-8.6163, -0.4748,
+    1.6187) where GoPro's parser gives (8.616, 0.475, 1.619) (both measured
+    on this clip). agrumi's imu_data.json follows UMI; --axes gpmf, GoPro."""
+    from agrumi.gopro import run_imu
+
+    run_imu(shared_data / "gopro/max-heromode.mp4", tmp_path / "umi.json")
+    run_imu(shared_data / "gopro/max-heromode.mp4", tmp_path / "gpmf.json", axes="gpmf")
+    umi, gp = read_imu_json(tmp_path / "umi.json"), read_imu_json(tmp_path / "gpmf.json")
+    assert np.allclose(umi.accel.values[0], [-8.6163, -0.4748, 1.6187], atol=6e-4)
+    assert np.allclose(umi.gyro.values[0], [0.2226, -0.0724, -0.1555], atol=6e-4)
+    assert np.allclose(gp.accel.values[0], [8.616, 0.475, 1.619], atol=6e-4)
+    run_imu(shared_data / "gopro/karma.mp4", tmp_path / "k.json")  # no MTRX: both orders are one
+    assert np.allclose(read_imu_json(tmp_path / "k.json").accel.values[0], [10.158, -0.852, -3.701], atol=6e-4)

@@ -361,12 +361,13 @@ def imu(
     video: Path = typer.Argument(..., help="A GoPro MP4 with its GPMF telemetry."),
     output: Path = typer.Option(Path("imu_data.json"), "--output", "-o", help="UMI's imu_data.json."),
     csv: Optional[Path] = typer.Option(None, "--csv", help="Also a CSV t,wx,wy,wz,ax,ay,az (what 'agrumi fuse' reads)."),
+    axes: str = typer.Option("umi", help="umi (the axis order UMI's imu_data.json and ORB-SLAM3 settings use) or gpmf (GoPro's parser's)."),
     quiet: bool = QuietOpt,
 ) -> None:
     """The GoPro's accelerometer and gyroscope on the video clock (t = 0 at the first frame)."""
     from .gopro import run_imu
 
-    g = _run(quiet, run_imu, video, output, csv)
+    g = _run(quiet, run_imu, video, output, csv, axes)
     if quiet:
         return
     out.print(f"{g.camera}, serial {g.serial or 'unknown'}, start {g.start_time.isoformat() if g.start_time else 'unknown'}; "
@@ -375,6 +376,20 @@ def imu(
         s = g.imu.accel if key == "ACCL" else g.imu.gyro
         out.print(f"{name}: {g.n_samples[key]} samples, {g.rates_hz[key]:.3f} Hz, {s.t_s[0]:.4f} to {s.t_s[-1]:.4f} s")
     out.print(f"Wrote {output}" + (f" and {csv}" if csv else ""))
+
+
+@app.command()
+def markers(
+    pdf: Path = typer.Option(..., "--pdf", help="The PDF to write."),
+    session: Optional[Path] = typer.Option(None, help="Print this session's markers (default: the simulator's layout, UMI's ids and sizes)."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Printable sheets of every marker at true size: fingers, cube, lateral, storage and the cameras' AprilTags."""
+    from .pipeline import run_markers
+
+    n = _run(quiet, run_markers, pdf, session)
+    if not quiet:
+        out.print(f"Wrote {pdf}: {n} pages. Print at 100 % (no 'fit to page') and measure the 100 mm bar.")
 
 
 @app.command()

@@ -39,6 +39,20 @@ class GoproTelemetry:
     timing: str  # "stmp" or "linear fit"
     rates_hz: dict = field(default_factory=dict)
     n_samples: dict = field(default_factory=dict)
+    #: each stream's MTRX (identity when the camera has none)
+    matrices: dict = field(default_factory=dict)
+
+    def umi_axes(self) -> ImuData:
+        """The values in the axis order of UMI's imu_data.json: gopro-telemetry
+        (which UMI's extractor, OpenImuCameraCalibrator's
+        extract_metadata_single.js, runs) applies MTRX transposed, so its
+        values are (M^T)^2 times GoPro's parser's: the same where MTRX is
+        symmetric or absent (HERO5), x and y negated on the MAX."""
+        def conv(s: ImuStream, M: np.ndarray) -> ImuStream:
+            return ImuStream(s.t_s, s.values @ (M.T @ M.T).T)
+
+        eye = np.eye(3)
+        return ImuData(accel=conv(self.imu.accel, self.matrices.get("ACCL", eye)), gyro=conv(self.imu.gyro, self.matrices.get("GYRO", eye)))
 
 
 def _met_packets(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict, dict]:
@@ -97,7 +111,7 @@ def read_gopro_telemetry(path: str | Path) -> GoproTelemetry:
     if len(payloads) != len(t_in):
         raise FormatError(f"{path}: {len(payloads)} GPMF payloads with IMU data but {len(t_in)} 'GoPro MET' samples in the MP4")
     serial = next((str(e["Default"].get("0x4341534e")) for e in entries if "Default" in e and "0x4341534e" in e["Default"]), None)
-    streams, rates, counts_out, timing = {}, {}, {}, "linear fit"
+    streams, rates, counts_out, mats, timing = {}, {}, {}, {}, "linear fit"
     base = None
     for key, name in STREAMS.items():
         vals, counts, stmp = [], [], []
@@ -111,7 +125,9 @@ def read_gopro_telemetry(path: str | Path) -> GoproTelemetry:
             scale = d.get("Scale", 1)
             v = raw / np.asarray(scale, float)
             if d.get("Matrix"):
-                v = v @ np.asarray(d["Matrix"][0], float).reshape(3, 3).T  # MTRX: camera axes from sensor axes
+                M = np.asarray(d["Matrix"][0], float).reshape(3, 3)
+                v = v @ M.T  # MTRX: camera axes from sensor axes, as gpmf-parser applies it
+                mats.setdefault(key, M)
             vals.append(v)
             counts.append(len(raw))
             stmp.append(d["TimestampUs"] * 1e-6 if "TimestampUs" in d else np.nan)
@@ -135,14 +151,18 @@ def read_gopro_telemetry(path: str | Path) -> GoproTelemetry:
     maker, model = str(parser.camera or ""), str(parser.model or "")
     camera = model if model.startswith(maker) else f"{maker} {model}".strip()
     return GoproTelemetry(ImuData(accel=streams["ACCL"], gyro=streams["GYRO"]), camera,
-                          serial, start_time(meta, vmeta, fps), fps, timing, rates, counts_out)
+                          serial, start_time(meta, vmeta, fps), fps, timing, rates, counts_out, mats)
 
 
 def run_imu(video: str | Path, out_json: str | Path | None = None, out_csv: str | Path | None = None,
-            progress=None) -> GoproTelemetry:
+            axes: str = "umi", progress=None) -> GoproTelemetry:
     """``agrumi imu``: the GoPro's IMU to UMI's ``imu_data.json`` (and optionally
     a CSV of t,wx,wy,wz,ax,ay,az at the gyro's instants, the accelerometer
-    interpolated there: the format ``agrumi fuse`` reads)."""
+    interpolated there: the format ``agrumi fuse`` reads). ``axes`` "umi"
+    writes UMI's axis order (what its ORB-SLAM3 settings and T_imu_cam
+    assume), "gpmf" GoPro's parser's."""
+    if axes not in ("umi", "gpmf"):
+        raise FormatError(f"--axes: '{axes}' is not one of umi, gpmf")
     from . import formats
 
     video = Path(video)
@@ -155,10 +175,11 @@ def run_imu(video: str | Path, out_json: str | Path | None = None, out_csv: str 
     if progress:
         progress("imu", 1, 2)
     start = g.start_time or _dt.datetime(1970, 1, 1, tzinfo=_dt.timezone.utc)
+    data = g.umi_axes() if axes == "umi" else g.imu
     if out_json is not None:
-        formats.write_imu_json(out_json, g.imu, g.fps, start, device=g.camera)
+        formats.write_imu_json(out_json, data, g.fps, start, device=g.camera)
     if out_csv is not None:
-        gy, ac = g.imu.gyro, g.imu.accel
+        gy, ac = data.gyro, data.accel
         acc = np.stack([np.interp(gy.t_s, ac.t_s, ac.values[:, j]) for j in range(3)], axis=1)
         formats.write_csv(out_csv, formats.IMU_CSV_COLUMNS, np.column_stack([gy.t_s, gy.values, acc]))
     if progress:

@@ -87,3 +87,72 @@ def plot_errors_over_time(path: Path, series: dict, tasks) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
+
+
+A4_MM = (210.0, 297.0)
+A3_MM = (297.0, 420.0)
+SHEET_MARGIN_MM = 15.0
+#: white quiet zone around each marker (the detectors need one), mm
+QUIET_MM = 6.0
+
+
+def sheet_size(sizes_mm: list[float]) -> tuple[float, float]:
+    """A4, or A3 when the largest marker and its quiet zone do not fit A4's width."""
+    return A4_MM if max(sizes_mm, default=0) + 2 * (SHEET_MARGIN_MM + QUIET_MM) <= A4_MM[0] else A3_MM
+
+
+def layout_markers(sizes_mm: list[float], page_mm: tuple[float, float] = A4_MM) -> list[tuple[int, float, float]]:
+    """(page, x, y) of each square's lower-left corner in mm, packed in rows from
+    the top of each page, with a quiet zone and room for a label below each."""
+    W, H = page_mm
+    out, page, x, y_top, row_h = [], 0, SHEET_MARGIN_MM, H - SHEET_MARGIN_MM, 0.0
+    for s in sizes_mm:
+        cell_w, cell_h = s + 2 * QUIET_MM, s + 2 * QUIET_MM + 6.0  # 6 mm for the label
+        if s + 2 * SHEET_MARGIN_MM > min(W, H):
+            raise ValueError(f"a {s:g} mm marker does not fit on a {W:g}x{H:g} mm page")
+        if x + cell_w > W - SHEET_MARGIN_MM:  # next row
+            x, y_top, row_h = SHEET_MARGIN_MM, y_top - row_h, 0.0
+        if y_top - cell_h < SHEET_MARGIN_MM:  # next page
+            page, x, y_top, row_h = page + 1, SHEET_MARGIN_MM, H - SHEET_MARGIN_MM, 0.0
+        out.append((page, x + QUIET_MM, y_top - QUIET_MM - s))
+        x += cell_w
+        row_h = max(row_h, cell_h)
+    return out
+
+
+def marker_sheets(path: Path, items: list[tuple[np.ndarray, float, str]], title: str = "", fmt: str = "pdf", dpi: int = 300) -> int:
+    """Printable pages of markers at true size: items are (image, edge length
+    in mm of the image's outer black square, label). Returns the page count.
+    Print at 100 % (no "fit to page") and check the 100 mm scale bar."""
+    from matplotlib.backends.backend_pdf import PdfPages
+
+    sizes = [s for _, s, _ in items]
+    W, H = sheet_size(sizes)
+    places = layout_markers(sizes, (W, H))
+    n_pages = max(p for p, _, _ in places) + 1 if places else 0
+    figs = []
+    for page in range(n_pages):
+        fig = plt.figure(figsize=(W / 25.4, H / 25.4))
+        ax = fig.add_axes([0, 0, 1, 1])
+        ax.set_xlim(0, W)
+        ax.set_ylim(0, H)
+        ax.axis("off")
+        # 100 mm scale bar and the title along the bottom margin
+        ax.plot([SHEET_MARGIN_MM, SHEET_MARGIN_MM + 100], [6, 6], color="k", lw=1)
+        ax.text(SHEET_MARGIN_MM, 8, "100 mm: print at 100 %, then measure", fontsize=7)
+        ax.text(W - SHEET_MARGIN_MM, 8, f"{title}  page {page + 1}/{n_pages}", fontsize=7, ha="right")
+        for (img, s, label), (p, x, y) in zip(items, places):
+            if p == page:
+                ax.imshow(img, cmap="gray", vmin=0, vmax=255, extent=(x, x + s, y, y + s), interpolation="nearest")
+                ax.text(x, y - QUIET_MM - 0.5, label, fontsize=6, va="top")
+        figs.append(fig)
+    with atomic_path(path) as tmp:
+        if fmt == "pdf":
+            with PdfPages(tmp) as pdf:
+                for fig in figs:
+                    pdf.savefig(fig)
+        else:  # one page as an image (for checking the scale)
+            figs[0].savefig(tmp, dpi=dpi, format=fmt)
+    for fig in figs:
+        plt.close(fig)
+    return n_pages
