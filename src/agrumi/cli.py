@@ -393,6 +393,51 @@ def markers(
 
 
 @app.command()
+def init(
+    session: Path = typer.Argument(..., help="The session folder to make."),
+    onboard: Path = typer.Option(..., help="The gripper's GoPro MP4 (its GPMF telemetry gives the IMU)."),
+    external: list[str] = typer.Option(..., help="NAME=VIDEO of an external camera (two or more)."),
+    gripper_calibration: Optional[Path] = typer.Option(None, help="The GoPro clip of the gripper opening and closing."),
+    aruco_config: Optional[Path] = typer.Option(None, help="UMI's aruco_config.yaml (marker ids and sizes)."),
+    intrinsics: Optional[Path] = typer.Option(None, help="The GoPro's OpenImuCameraCalibrator JSON (default: UMI's 2.7K calibration)."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Make a session folder around your own videos; then 'agrumi check' lists what to fill in."""
+    from .realdata import run_init
+
+    ext = {}
+    for e in external:
+        name, sep, path = e.partition("=")
+        if not sep or not name or not path:
+            _fail(AgrumiError(f"--external: expected NAME=VIDEO, got '{e}'"))
+        ext[name] = Path(path)
+    p = _run(quiet, run_init, session, onboard, ext, gripper_calibration=gripper_calibration, aruco_config=aruco_config,
+             intrinsics=intrinsics)
+    if not quiet:
+        out.print(f"Wrote {p}. Next: 'agrumi check {session}' lists the values to fill in.")
+
+
+@app.command()
+def check(
+    session: Path = typer.Argument(..., help="Session folder (or its session.yaml)."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Every missing or implausible value of a session, before any stage runs (exit code 1 if any)."""
+    from .realdata import run_check
+
+    r = _run(quiet, run_check, session)
+    if not quiet:
+        for line in r.info:
+            out.print(line, highlight=False)
+    for line in r.problems:
+        err.print(f"[bold red]problem:[/] {line}", highlight=False, soft_wrap=True)
+    if not r.ok:
+        raise typer.Exit(1)
+    if not quiet:
+        out.print("[green]No problems found.[/]")
+
+
+@app.command()
 def demo(
     out_dir: Path = typer.Argument(Path("agrumi-demo"), help="Folder for the demo session."),
     preset: str = typer.Option("paper", help="Simulator preset."),

@@ -239,20 +239,40 @@ class SessionConfig(Strict):
         return self
 
 
-def _format_error(source: str, err: ValidationError) -> str:
-    first = err.errors()[0]
-    loc_parts = list(first["loc"])
-    msg = first["msg"].removeprefix("Value error, ")
-    if first["type"] == "extra_forbidden":
+def _format_one(source: str, e: dict) -> str:
+    loc_parts = list(e["loc"])
+    msg = e["msg"].removeprefix("Value error, ")
+    value = e.get("input")
+    if isinstance(value, str) and value.startswith("PLACEHOLDER"):
+        msg = f"still a placeholder: {value.removeprefix('PLACEHOLDER').lstrip(': ')}"
+        while loc_parts and not isinstance(loc_parts[-1], str) or (loc_parts and loc_parts[-1] in ("matrix", "translation")):
+            loc_parts.pop()  # pydantic's union branches: report the field, not the alternative it tried
+    elif e["type"] == "extra_forbidden":
         msg = "unknown key"
-    elif first["type"] in ("missing", "too_long") and loc_parts and isinstance(loc_parts[-1], int):
+    elif e["type"] in ("missing", "too_long") and loc_parts and isinstance(loc_parts[-1], int):
         loc_parts.pop()  # a fixed-length list (a vector, a quaternion) of the wrong length
         msg = "has the wrong number of elements"
-    elif first["type"] == "missing":
+    elif e["type"] == "missing":
         msg = "required field is missing"
     loc = ".".join(str(p) for p in loc_parts) or "(top level)"
+    return f"{source}: {loc}: {msg}"
+
+
+def _format_error(source: str, err: ValidationError) -> str:
     more = len(err.errors()) - 1
-    return f"{source}: {loc}: {msg}" + (f" (and {more} more problem{'s' * (more > 1)})" if more else "")
+    return _format_one(source, err.errors()[0]) + (f" (and {more} more problem{'s' * (more > 1)})" if more else "")
+
+
+def format_errors(source: str, data: object, root: Path | None, model=None) -> list[str]:
+    """Every problem of a parsed session.yaml, one line each (``agrumi check``);
+    the same line twice (a placeholder tried against each form) only once."""
+    if not isinstance(data, dict):
+        return [f"{source}: expected a mapping at the top level, got {type(data).__name__}"]
+    try:
+        (model or SessionConfig).model_validate(data, context={"root": root})
+    except ValidationError as e:
+        return list(dict.fromkeys(_format_one(source, x) for x in e.errors()))
+    return []
 
 
 def validate_config(data: object, root: Path | None, source: str = "session.yaml") -> SessionConfig:

@@ -1,0 +1,76 @@
+"""agrumi init and agrumi check: a session around a user's own videos, and every
+missing or implausible value listed before any stage runs."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+from typer.testing import CliRunner
+
+from agrumi.cli import app
+from agrumi.errors import AgrumiError
+from agrumi.formats import read_yaml, write_yaml
+from agrumi.realdata import run_check, run_init
+
+
+def test_check_passes_a_complete_session(quick_session):
+    r = run_check(quick_session)
+    assert r.ok, r.problems
+    assert any(x.startswith("onboard.video:") and "60.000 fps" in x for x in r.info)
+    assert any("gyroscope" in x and "Hz" in x for x in r.info)
+    assert any(x.startswith("onboard.intrinsics: 2704x2028 scaled to 480x360") for x in r.info)
+
+
+def test_init_then_check_lists_every_placeholder(shared_data, quick_session, tmp_path):
+    """init from the GoPro MAX clip (its IMU from GPMF), UMI's aruco_config and
+    intrinsics, and the simulator's external videos: UMI's ids and sizes are
+    filled in, and check names each placeholder and nothing else."""
+    s = tmp_path / "mine"
+    r = CliRunner().invoke(app, ["init", str(s), "--onboard", str(shared_data / "gopro/max-heromode.mp4"),
+                                 "--external", f"cam0={quick_session / 'external/cam0.mp4'}",
+                                 "--external", f"cam1={quick_session / 'external/cam1.mp4'}",
+                                 "--aruco-config", str(shared_data / "umi/aruco_config.yaml"),
+                                 "--intrinsics", str(shared_data / "umi/gopro_intrinsics_2_7k.json"), "--quiet"])
+    assert r.exit_code == 0, r.output
+    cfg = read_yaml(s / "session.yaml")
+    assert cfg["storage_marker"] == {"id": 12, "size_m": 0.16} and cfg["gripper"]["left_finger"] == {"id": 0, "size_m": 0.016}
+    assert [m["size_m"] for m in cfg["gripper"]["body_markers"]] == [0.06] * 4
+    assert abs(cfg["onboard"]["imu"]["rate_hz"] - 197.5) < 0.5 and (s / "onboard/imu_data.json").is_file()
+    rep = run_check(s)
+    placeholders = [p for p in rep.problems if "still a placeholder" in p]
+    assert len(placeholders) == len(rep.problems) == 4 + 1 + 2 * 3, rep.problems
+    assert any("external_cameras.cam1.tag.T_tag_cam: still a placeholder" in p for p in placeholders)
+    r = CliRunner().invoke(app, ["check", str(s)])
+    assert r.exit_code == 1 and "gripper.tcp_offset_m: still a placeholder" in r.output
+    with pytest.raises(AgrumiError, match="exists already"):
+        run_init(s, shared_data / "gopro/max-heromode.mp4", {"cam0": quick_session / "external/cam0.mp4", "cam1": quick_session / "external/cam1.mp4"})
+
+
+def test_check_finds_implausible_values(quick_session, tmp_path):
+    """A copy of the quick session with the external intrinsics of another
+    resolution, a TCP 2 m away and a missing video: each reported."""
+    s = tmp_path / "s"
+    shutil.copytree(quick_session, s, ignore=shutil.ignore_patterns("output"))
+    cfg = read_yaml(s / "session.yaml")
+    cfg["gripper"]["tcp_offset_m"] = [0.0, 0.0, 2.0]
+    write_yaml(s / "session.yaml", cfg)
+    intr = read_yaml(s / cfg["external_cameras"]["cam1"]["intrinsics"])  # JSON is YAML
+    intr["image_width"] = 1280
+    import json
+
+    (s / cfg["external_cameras"]["cam1"]["intrinsics"]).write_text(json.dumps(intr))
+    problems = run_check(s).problems
+    assert any("external_cameras.cam1.intrinsics: calibrated at 1280x450 but the video is 800x450" in p for p in problems), problems
+    assert any("gripper.tcp_offset_m: 2.00 m from the camera is implausible" in p for p in problems), problems
+    (s / cfg["external_cameras"]["cam0"]["video"]).unlink()
+    problems = run_check(s).problems
+    assert any("external_cameras.cam0.video: file not found" in p for p in problems), problems
+
+
+def test_init_needs_a_gopro_mp4_and_two_cameras(quick_session, tmp_path):
+    with pytest.raises(AgrumiError, match="no 'GoPro MET' track"):
+        run_init(tmp_path / "a", quick_session / "onboard/video.mp4",
+                 {"cam0": quick_session / "external/cam0.mp4", "cam1": quick_session / "external/cam1.mp4"})
+    with pytest.raises(AgrumiError, match="two or more are needed"):
+        run_init(tmp_path / "b", quick_session / "onboard/video.mp4", {"cam0": quick_session / "external/cam0.mp4"})
