@@ -74,3 +74,41 @@ def test_init_needs_a_gopro_mp4_and_two_cameras(quick_session, tmp_path):
                  {"cam0": quick_session / "external/cam0.mp4", "cam1": quick_session / "external/cam1.mp4"})
     with pytest.raises(AgrumiError, match="two or more are needed"):
         run_init(tmp_path / "b", quick_session / "onboard/video.mp4", {"cam0": quick_session / "external/cam0.mp4"})
+
+
+def test_calibrate_camera_on_a_simulated_charuco_video(tmp_path):
+    """A rendered ChArUco video through a known pinhole with distortion: focal
+    lengths within 0.5 %, k1 and k2 close, and the JSON it writes is the one
+    session.yaml reads; a wrong dictionary is a clear error and writes nothing."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from agrumi.calibrate import BoardSpec
+    from agrumi.camera import PinholeCamera
+    from agrumi.formats import read_pinhole_intrinsics
+    from agrumi.sim.external import render_board_video
+
+    true = PinholeCamera(width=640, height=360, fx=350.0, fy=351.0, cx=322.0, cy=178.0, dist=(-0.08, 0.05, 0.0003, -0.0002, 0.0))
+    spec = BoardSpec()
+    rng = np.random.default_rng(0)
+    centre = np.array([spec.squares[0] * spec.square_m / 2, spec.squares[1] * spec.square_m / 2, 0.0])
+    poses = []
+    for _ in range(60):  # the board swept over the whole view, as the docs tell a user to
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("xyz", rng.uniform([-35, -35, -20], [35, 35, 20]), degrees=True).as_matrix()
+        T[:3, 3] = rng.uniform([-0.2, -0.1, 0.3], [0.2, 0.1, 0.55]) - T[:3, :3] @ centre
+        poses.append(T)
+    render_board_video(tmp_path / "board.mp4", true, spec, poses)
+    r = CliRunner().invoke(app, ["calibrate-camera", str(tmp_path / "board.mp4"), "-o", str(tmp_path / "cam.json"),
+                                 "--step", "1", "--quiet"])
+    assert r.exit_code == 0, r.output
+    cam = read_pinhole_intrinsics(tmp_path / "cam.json")
+    assert (cam.width, cam.height) == (640, 360)
+    assert abs(cam.fx - true.fx) / true.fx < 0.005 and abs(cam.fy - true.fy) / true.fy < 0.005, cam
+    # the principal point trades off against the board poses' rotation and the
+    # tangential terms: a few pixels, not a fraction of one
+    assert abs(cam.cx - true.cx) < 3 and abs(cam.cy - true.cy) < 3, cam
+    assert abs(cam.dist[0] - true.dist[0]) < 0.005 and abs(cam.dist[1] - true.dist[1]) < 0.01, cam.dist
+    bad = CliRunner().invoke(app, ["calibrate-camera", str(tmp_path / "board.mp4"), "-o", str(tmp_path / "x.json"),
+                                   "--dictionary", "DICT_4X4_50", "--quiet"])
+    assert bad.exit_code == 1 and "ChArUco board: seen in only 0 frames" in bad.output and not (tmp_path / "x.json").exists()

@@ -437,6 +437,39 @@ def check(
         out.print("[green]No problems found.[/]")
 
 
+@app.command("calibrate-camera")
+def calibrate_camera(
+    video: Path = typer.Argument(..., help="A video of a ChArUco board moved in front of the camera."),
+    output: Path = typer.Option(..., "--output", "-o", help="The pinhole intrinsics JSON (what session.yaml points to)."),
+    board: str = typer.Option("charuco", help="The board type (charuco)."),
+    squares: str = typer.Option("7x5", help="Squares across x down, e.g. 7x5."),
+    square: float = typer.Option(0.04, help="Square edge (m)."),
+    marker: float = typer.Option(0.03, help="Marker edge (m)."),
+    dictionary: str = typer.Option("DICT_5X5_100", help="The board's ArUco dictionary."),
+    step: int = typer.Option(5, help="Use every STEP-th frame."),
+    k3: bool = typer.Option(False, "--k3", help="Also fit k3 (strong distortion)."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """An external camera's intrinsics from a ChArUco board video (OpenCV)."""
+    from .calibrate import BoardSpec, run_calibrate_camera
+
+    try:
+        if board != "charuco":
+            raise AgrumiError(f"--board: '{board}' is not supported; expected charuco")
+        cols, _, rows = squares.lower().partition("x")
+        spec = BoardSpec((int(cols), int(rows)), square, marker, dictionary)
+    except ValueError:
+        _fail(AgrumiError(f"--squares: expected COLUMNSxROWS such as 7x5, got '{squares}'"))
+    except AgrumiError as e:
+        _fail(e)
+    r = _run(quiet, run_calibrate_camera, video, output, spec, step, k3)
+    if not quiet:
+        c = r.camera
+        out.print(f"{c.width}x{c.height}: fx {c.fx:.2f}, fy {c.fy:.2f}, cx {c.cx:.2f}, cy {c.cy:.2f}, distortion "
+                  f"{[round(d, 5) for d in c.dist]}; RMS {r.rms_px:.3f} px over {r.views_used} views "
+                  f"({r.frames_read} frames read). Wrote {output}")
+
+
 @app.command()
 def demo(
     out_dir: Path = typer.Argument(Path("agrumi-demo"), help="Folder for the demo session."),

@@ -238,3 +238,31 @@ class ExternalRenderer:
             img = cv2.GaussianBlur(img, (0, 0), 40) * np.float32(0.15) + np.float32(20.0)
         img *= np.float32(brightness(np.array([t]), self.phases)[0])
         return add_sensor_noise(img, np.random.default_rng([self.seed, 11 + self.rig.tag_id, index]))
+
+
+def render_board_video(path, cam, spec, poses, fps: float = 30.0, seed: int = 0) -> None:
+    """A video of a flat board image (the board's own ``generateImage``) seen by
+    ``cam`` (a PinholeCamera, distortion included) at each pose T_cam_board
+    (4x4): every output pixel's ray, undistorted, meets the board's plane."""
+    from ..video import VideoWriter
+
+    board = spec.board()
+    cols, rows = spec.squares
+    px_per_m = 4000.0
+    tex = board.generateImage((int(cols * spec.square_m * px_per_m), int(rows * spec.square_m * px_per_m)), marginSize=0)
+    yy, xx = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64)
+    pts = np.stack([xx.ravel(), yy.ravel()], 1).reshape(-1, 1, 2)
+    rays = cv2.undistortPoints(pts, cam.K, cam.D).reshape(-1, 2)
+    rays = np.concatenate([rays, np.ones((len(rays), 1))], 1)
+    rng = np.random.default_rng(seed)
+    with VideoWriter(path, cam.width, cam.height, fps) as w:
+        for T in poses:
+            R, t = T[:3, :3], T[:3, 3]
+            n = R[:, 2]  # the board's plane: z = 0 in its frame
+            s = (n @ t) / (rays @ n)
+            X = (rays * s[:, None] - t) @ R  # board-frame points
+            u = (X[:, 0] * px_per_m).astype(np.float32).reshape(cam.height, cam.width)
+            v = (X[:, 1] * px_per_m).astype(np.float32).reshape(cam.height, cam.width)
+            img = cv2.remap(tex, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=128)
+            img = np.clip(img.astype(np.float32) * 0.8 + 25 + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+            w.write(cv2.cvtColor(img, cv2.COLOR_GRAY2RGB))
