@@ -112,3 +112,50 @@ def test_calibrate_camera_on_a_simulated_charuco_video(tmp_path):
     bad = CliRunner().invoke(app, ["calibrate-camera", str(tmp_path / "board.mp4"), "-o", str(tmp_path / "x.json"),
                                    "--dictionary", "DICT_4X4_50", "--quiet"])
     assert bad.exit_code == 1 and "ChArUco board: seen in only 0 frames" in bad.output and not (tmp_path / "x.json").exists()
+
+
+def test_init_from_umi_then_segment_and_evaluate(quick_session, tmp_path):
+    """A UMI session layout (a demo's raw_video.mp4, imu_data.json and ORB-SLAM3
+    camera_trajectory.csv, a gripper calibration, aruco_config.yaml) made from
+    the quick session: init --from-umi makes a session that check passes, that
+    segments into the simulator's tasks, and that evaluates the SLAM file."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from agrumi.formats import read_json, read_tum, write_umi_camera_trajectory
+    from agrumi.realdata import run_init_from_umi
+    from agrumi.segment import run_segment
+
+    umi = tmp_path / "umi"
+    demo = umi / "demos/demo_C3441328164125_2026.06.01_09.00.00.000000"
+    cal = umi / "demos/gripper_calibration_C3441328164125_2026.06.01_08.59.00.000000"
+    demo.mkdir(parents=True)
+    cal.mkdir(parents=True)
+    (demo / "raw_video.mp4").symlink_to(quick_session / "onboard/video.mp4")
+    (cal / "raw_video.mp4").symlink_to(quick_session / "onboard/gripper_calibration.mp4")
+    shutil.copy(quick_session / "onboard/imu_data.json", demo / "imu_data.json")
+    t, xyz, q = read_tum(quick_session / "groundtruth/trajectory.tum")
+    G = Rotation.from_euler("z", 30, degrees=True)
+    write_umi_camera_trajectory(demo / "camera_trajectory.csv", t, G.apply(xyz), (G * Rotation.from_quat(q)).as_quat(),
+                                np.zeros(len(t), bool))
+    # UMI's layout of aruco_config.yaml (../shared/data/umi has the real one)
+    write_yaml(umi / "aruco_config.yaml", {"aruco_dict": {"predefined": "DICT_4X4_50"},
+                                           "marker_size_map": {"default": 0.16, 0: 0.016, 1: 0.016, 12: 0.16}})
+    r = CliRunner().invoke(app, ["init", str(tmp_path / "mine"), "--from-umi", str(umi), "--quiet"])
+    assert r.exit_code == 0, r.output
+    path = tmp_path / "mine" / demo.name / "session.yaml"
+    assert path.is_file() and run_check(path.parent).ok, run_check(path.parent).problems
+    cfg = read_yaml(path)
+    assert np.allclose(cfg["gripper"]["tcp_offset_m"], [0.0, 0.086, 0.21965]) and cfg["external_cameras"] == {}
+    seg = run_segment(path.parent)
+    truth = read_json(quick_session / "groundtruth/events.json")["tasks"]
+    assert len(seg.tasks) == len(truth) == 2
+    assert max(abs(a.end_frame - b["end_frame"]) for a, b in zip(seg.tasks, truth)) <= 3
+    from agrumi.evaluate import run_evaluate
+
+    ev = run_evaluate(path.parent, gt=quick_session / "groundtruth/trajectory.tum", orbslam=demo / "camera_trajectory.csv")
+    assert set(ev.methods) == {"orbslam3"} and ev.methods["orbslam3"]["session"]["translation_m"]["rmse"] < 1e-6
+    with pytest.raises(AgrumiError, match="exists and is not empty"):
+        run_init_from_umi(tmp_path / "mine", umi)
+    with pytest.raises(AgrumiError, match="no demos/demo_"):
+        run_init_from_umi(tmp_path / "other", tmp_path)

@@ -395,16 +395,24 @@ def markers(
 @app.command()
 def init(
     session: Path = typer.Argument(..., help="The session folder to make."),
-    onboard: Path = typer.Option(..., help="The gripper's GoPro MP4 (its GPMF telemetry gives the IMU)."),
-    external: list[str] = typer.Option(..., help="NAME=VIDEO of an external camera (two or more)."),
+    onboard: Optional[Path] = typer.Option(None, help="The gripper's GoPro MP4 (its GPMF telemetry gives the IMU)."),
+    external: list[str] = typer.Option([], help="NAME=VIDEO of an external camera (two or more)."),
+    from_umi: Optional[Path] = typer.Option(None, help="A UMI session folder: one agrumi session per demo video."),
     gripper_calibration: Optional[Path] = typer.Option(None, help="The GoPro clip of the gripper opening and closing."),
     aruco_config: Optional[Path] = typer.Option(None, help="UMI's aruco_config.yaml (marker ids and sizes)."),
     intrinsics: Optional[Path] = typer.Option(None, help="The GoPro's OpenImuCameraCalibrator JSON (default: UMI's 2.7K calibration)."),
     quiet: bool = QuietOpt,
 ) -> None:
     """Make a session folder around your own videos; then 'agrumi check' lists what to fill in."""
-    from .realdata import run_init
+    from .realdata import run_init, run_init_from_umi
 
+    if from_umi is not None:
+        paths = _run(quiet, run_init_from_umi, session, from_umi)
+        if not quiet:
+            out.print(f"Wrote {len(paths)} sessions under {session}, one per UMI demo: " + ", ".join(p.parent.name for p in paths))
+        return
+    if onboard is None:
+        _fail(AgrumiError("--onboard: the gripper's GoPro MP4 is needed (or --from-umi UMI_SESSION_DIR)"))
     ext = {}
     for e in external:
         name, sep, path = e.partition("=")

@@ -216,7 +216,8 @@ class SessionConfig(Strict):
     @field_validator("external_cameras")
     @classmethod
     def _camera_names(cls, cams: dict[str, ExternalCamera]) -> dict[str, ExternalCamera]:
-        if "cam0" not in cams:
+        # none is an on-board-only session (segment; evaluate other trajectories)
+        if cams and "cam0" not in cams:
             raise ValueError("needs a camera named 'cam0': the tag under it defines the world frame")
         for name in cams:
             if not (name.startswith("cam") and name[3:].isdigit()):

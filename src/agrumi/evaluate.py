@@ -187,8 +187,15 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
             candidates[name] = (tr, "none", 0.0)
     elif (session.output / "trajectory.tum").is_file():
         candidates["trajectory.tum"] = (read(session.output / "trajectory.tum"), "none", 0.0)
-    else:
-        raise InputError(f"{session.output}: no trajectory (run 'agrumi localize' and 'agrumi track' first)")
+    elif orbslam is None and not estimates:
+        raise InputError(f"{session.output}: no trajectory (run 'agrumi localize' and 'agrumi track' first, "
+                         "or give --orbslam / --estimate)")
+    if orbslam is not None:
+        o = read(orbslam, "umi")
+        off = estimate_offset(raw.t, raw.R, o.t, o.R) if orbslam_offset is None else orbslam_offset
+        candidates["orbslam3"] = (o, alignment, off)
+    for name, (path, fmt) in (estimates or {}).items():
+        candidates[name] = (read(path, fmt), alignment, 0.0)
     estimated_hand_eye = isinstance(T_body_cam, str)
     if estimated_hand_eye:
         if T_body_cam != "estimate":
@@ -197,12 +204,6 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
         i, j = associate(raw.t, first.t, max_diff)
         T_body_cam = estimate_hand_eye(raw.p[i], raw.R[i], first.p[j], first.R[j])
     ref = hand_eye(raw, T_body_cam)
-    if orbslam is not None:
-        o = read(orbslam, "umi")
-        off = estimate_offset(ref.t, ref.R, o.t, o.R) if orbslam_offset is None else orbslam_offset
-        candidates["orbslam3"] = (o, alignment, off)
-    for name, (path, fmt) in (estimates or {}).items():
-        candidates[name] = (read(path, fmt), alignment, 0.0)
     progress("evaluate", 1, 3)
     result = EvaluationResult(tasks=[{k: t[k] for k in ("index", "start_time", "end_time", "complete")} for t in tasks])
     for name, (tr, al, off) in candidates.items():

@@ -238,6 +238,9 @@ def run_localize(session_path: str | Path, progress: ProgressFn = no_progress, r
     (``detections``: those of an earlier run on the same session, e.g. the
     bundle adjustment's, so the videos are not decoded again)."""
     session = load_session(session_path)
+    if len(session.config.external_cameras) < 2:
+        raise InputError(f"{session.root / 'session.yaml'}: external_cameras: {len(session.config.external_cameras)} listed; "
+                         "this stage needs two or more (an on-board-only session can be segmented and evaluated)")
     path = Path(rig_path) if rig_path else session.output / "rig.json"
     if not path.is_file():
         raise InputError(f"{path}: no rig calibration (run 'agrumi calibrate-rig {session.root}' first)")

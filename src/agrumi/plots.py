@@ -75,8 +75,9 @@ def plot_errors_over_time(path: Path, series: dict, tasks) -> None:
     method, with the task spans shaded."""
     fig, (a0, a1) = plt.subplots(2, 1, figsize=(11, 5.5), sharex=True, constrained_layout=True)
     for name, res in series.items():
-        a0.plot(res["t"], res["translation_m"] * 1e3, lw=0.8, label=name)
-        a1.plot(res["t"], res["rotation_deg"], lw=0.8, label=name)
+        # floored for the log axis: an exact pose (a copy, a test) has zero error
+        a0.plot(res["t"], np.maximum(res["translation_m"] * 1e3, 1e-4), lw=0.8, label=name)
+        a1.plot(res["t"], np.maximum(res["rotation_deg"], 1e-5), lw=0.8, label=name)
     for ax in (a0, a1):
         _shade_tasks(ax, tasks)
         ax.set_yscale("log")

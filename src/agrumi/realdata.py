@@ -221,3 +221,67 @@ def run_check(session_path: str | Path, progress: ProgressFn = no_progress) -> C
                                 "is implausible (expected under 0.5 m)")
     progress("check", 4, 4)
     return rep
+
+
+#: UMI's TCP in the GoPro's camera frame (06_generate_dataset_plan.py: 0.086 m
+#: down to the gripper's centre line, 0.01465 m optical centre to mount plus
+#: the 0.205 m mount-to-fingertip default)
+UMI_TCP_OFFSET_M = (0.0, 0.086, 0.01465 + 0.205)
+
+
+def run_init_from_umi(session_dir: str | Path, umi_dir: str | Path, progress: ProgressFn = no_progress) -> list[Path]:
+    """One agrumi session per UMI demo (``demos/demo_*/raw_video.mp4`` with its
+    ``imu_data.json``): the demo's video is the on-board video, UMI's
+    intrinsics, marker sizes and TCP fill the rest, and no external camera is
+    listed (a UMI session has none): ``segment`` and ``evaluate --orbslam
+    demos/.../camera_trajectory.csv`` run on it. Returns the session.yaml paths."""
+    from .camera import UMI_GOPRO_2_7K
+    from .imu import UMI_GOPRO_T_IMU_CAM
+
+    umi, out = Path(umi_dir), Path(session_dir)
+    demos = sorted(d for d in (umi / "demos").glob("demo_*") if (d / "raw_video.mp4").is_file())
+    if not demos:
+        raise InputError(f"{umi}: no demos/demo_*/raw_video.mp4 (expected UMI's session layout after 00_process_videos.py)")
+    if out.exists() and any(out.iterdir()):
+        raise InputError(f"{out}: exists and is not empty; init never overwrites (choose another folder)")
+    cal = sorted((umi / "demos").glob("gripper_calibration_*/raw_video.mp4"))
+    aruco = umi / "aruco_config.yaml"
+    dictionary, sizes, default_size = read_umi_aruco_config(aruco) if aruco.is_file() else (
+        "DICT_4X4_50", {0: 0.016, 1: 0.016, 12: 0.16}, 0.16)
+    size = lambda i: sizes.get(i, default_size)  # noqa: E731
+    written = []
+    for k, demo in enumerate(demos):
+        progress("init", k, len(demos))
+        root = out / demo.name
+        (root / "calibration").mkdir(parents=True)
+        formats.write_openicc_intrinsics(root / "calibration/gopro_intrinsics_2_7k.json", UMI_GOPRO_2_7K, 59.94005994005994)
+        imu_json = demo / "imu_data.json"
+        if not imu_json.is_file():
+            from .gopro import run_imu
+
+            run_imu(demo / "raw_video.mp4", root / "imu_data.json")
+            imu_json = root / "imu_data.json"
+        cfg = {
+            "format_version": 1, "name": demo.name, "task": DEFAULT_TASK,
+            "onboard": {
+                "video": _rel(demo / "raw_video.mp4", root), "intrinsics": "calibration/gopro_intrinsics_2_7k.json",
+                **({"gripper_calibration": _rel(cal[0], root)} if cal else {}),
+                "imu": {"source": "json", "path": _rel(imu_json, root), "rate_hz": 200.0,
+                        "T_imu_cam": {"matrix": UMI_GOPRO_T_IMU_CAM.tolist()}, "time_offset_s": 0.0,
+                        "noise": ImuNoise().model_dump()},
+            },
+            "gripper": {"dictionary": dictionary, "left_finger": {"id": 0, "size_m": size(0)},
+                        "right_finger": {"id": 1, "size_m": size(1)}, "tcp_offset_m": list(UMI_TCP_OFFSET_M)},
+            "storage_marker": {"id": next((i for i in UMI_STORAGE_IDS if i in sizes), 12),
+                               "size_m": size(next((i for i in UMI_STORAGE_IDS if i in sizes), 12))},
+            "external_cameras": {},
+            "thresholds": dict(DEFAULT_THRESHOLDS),
+            "output_dir": "output",
+        }
+        header = (f"# agrumi session, written by agrumi {__version__} init --from-umi {umi} ({demo.name}).\n"
+                  "# The storage marker: one of UMI's table markers (ids 12-19); set the one by your storage box.\n"
+                  f"# UMI's ORB-SLAM3 trajectory for 'agrumi evaluate --orbslam': {demo / 'camera_trajectory.csv'}\n")
+        formats.write_yaml(root / "session.yaml", cfg, header)
+        written.append(root / "session.yaml")
+    progress("init", len(demos), len(demos))
+    return written

@@ -381,6 +381,9 @@ def run_calibrate_rig(session_path: str | Path, refine: bool = False, n_frames: 
                       progress: ProgressFn = no_progress) -> RigResult:
     """Estimate the rig, write ``output/rig.json`` and return it."""
     session = load_session(session_path)
+    if len(session.config.external_cameras) < 2:
+        raise InputError(f"{session.root / 'session.yaml'}: external_cameras: {len(session.config.external_cameras)} listed; "
+                         "this stage needs two or more (an on-board-only session can be segmented and evaluated)")
     cfg = session.config
     mounts = {n: c.tag.T_tag_cam.as_matrix() for n, c in cfg.external_cameras.items()}
     obs, checked, rejected = detect_tags(session, n_frames, progress)
