@@ -129,3 +129,14 @@ def test_imu_data_json_uses_umis_axis_order(shared_data, tmp_path):
     assert np.allclose(gp.accel.values[0], [8.616, 0.475, 1.619], atol=6e-4)
     run_imu(shared_data / "gopro/karma.mp4", tmp_path / "k.json")  # no MTRX: both orders are one
     assert np.allclose(read_imu_json(tmp_path / "k.json").accel.values[0], [10.158, -0.852, -3.701], atol=6e-4)
+
+
+def test_orientation_strings_give_the_cameras_matrix():
+    """The GoPro MAX's ORIN 'XzY' and ORIO 'ZXY' rebuild the MTRX it stores
+    ([[0,-1,0],[1,0,0],[0,0,1]]): the fallback for a camera without MTRX."""
+    from agrumi.gopro import orientation_matrix
+
+    assert np.array_equal(orientation_matrix("XzY", "ZXY"), [[0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    assert np.array_equal(orientation_matrix("XYZ", "XYZ"), np.eye(3))
+    with pytest.raises(FormatError, match="ORIN 'XXY'"):
+        orientation_matrix("XXY", "XYZ")

@@ -55,6 +55,19 @@ class GoproTelemetry:
         return ImuData(accel=conv(self.imu.accel, self.matrices.get("ACCL", eye)), gyro=conv(self.imu.gyro, self.matrices.get("GYRO", eye)))
 
 
+def orientation_matrix(orin: str, orio: str) -> np.ndarray:
+    """MTRX from ORIN (the axis each stored channel holds; lower case:
+    negated) and ORIO (the output's axes), as GoPro's parser builds it when a
+    camera gives the two strings but no MTRX."""
+    if sorted(orin.upper()) != sorted(orio.upper()) or len(orin) != 3:
+        raise FormatError(f"GPMF: ORIN '{orin}' and ORIO '{orio}' are not two orders of the same three axes")
+    M = np.zeros((3, 3))
+    for i, out_axis in enumerate(orio.upper()):
+        j = orin.upper().index(out_axis)
+        M[i, j] = -1.0 if orin[j].islower() else 1.0
+    return M
+
+
 def _met_packets(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict, dict]:
     """(payload start s, payload end s, video fps, container metadata, video stream metadata)."""
     import av
@@ -124,8 +137,12 @@ def read_gopro_telemetry(path: str | Path) -> GoproTelemetry:
             raw = np.array([[s["x"], s["y"], s["z"]] for s in d["Data"]], float)
             scale = d.get("Scale", 1)
             v = raw / np.asarray(scale, float)
+            M = None
             if d.get("Matrix"):
                 M = np.asarray(d["Matrix"][0], float).reshape(3, 3)
+            elif d.get("OrientationIn") and d.get("OrientationOut"):
+                M = orientation_matrix(d["OrientationIn"], d["OrientationOut"])
+            if M is not None:
                 v = v @ M.T  # MTRX: camera axes from sensor axes, as gpmf-parser applies it
                 mats.setdefault(key, M)
             vals.append(v)
