@@ -352,7 +352,7 @@ def evaluate(
              alignment=align, max_diff=max_diff)
     if quiet:
         return
-    out.print(markdown_table(r), markup=False, highlight=False)
+    out.print(markdown_table(r), markup=False, highlight=False, soft_wrap=True)
     out.print("Wrote " + ", ".join(str(p) for p in r.outputs))
 
 
@@ -520,5 +520,5 @@ def demo(
         from .evaluate import markdown_table
 
         out.print("Per task (agrumi evaluate; figures in output/figures/):")
-        out.print(markdown_table(r.evaluation), markup=False, highlight=False)
+        out.print(markdown_table(r.evaluation), markup=False, highlight=False, soft_wrap=True)
     out.print("Stages run: " + ", ".join(r.stages))
