@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from agrumi.config import load_session
-from agrumi.evaluation import aligned_errors, interpolate_poses, trajectory_errors
+from agrumi.evaluation import ape, interpolate_poses, trajectory_errors
 from agrumi.formats import read_json, read_rig_json, read_tum
 from agrumi.fusion import ImuSamples
 from agrumi.fusion_rl import RlOptions, fuse_rl
@@ -46,7 +46,8 @@ def errors(r, truth, blackouts) -> str:
     ep, er, _, inside = trajectory_errors(r.t, r.T_world_cam, *truth)
     t = r.t[inside]
     p_true, R_true, _ = interpolate_poses(t, *truth)
-    ap, ar = aligned_errors(r.T_world_cam[inside, :3, 3], r.T_world_cam[inside, :3, :3], p_true, R_true)
+    al = ape(p_true, R_true, r.T_world_cam[inside, :3, 3], r.T_world_cam[inside, :3, :3], "se3")
+    ap, ar = al["translation_m"], al["rotation_deg"]
     gap = np.zeros(len(t), bool)
     for a, b in blackouts:
         gap |= (t >= a) & (t < b)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from agrumi.evaluation import aligned_errors, umeyama
+from agrumi.evaluation import ape, umeyama
 
 
 def test_umeyama_recovers_a_known_similarity_and_se3():
@@ -22,12 +22,13 @@ def test_umeyama_recovers_a_known_similarity_and_se3():
     assert np.isclose(np.linalg.det(Re), 1.0)
 
 
-def test_aligned_errors_remove_a_rigid_offset_but_not_noise():
+def test_se3_aligned_ape_removes_a_rigid_offset_but_not_noise():
     rng = np.random.default_rng(2)
     p_true = rng.normal(size=(300, 3))
     R_true = Rotation.random(300, random_state=3).as_matrix()
     G = Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix()
     p = (p_true + rng.normal(0, 0.002, p_true.shape)) @ G.T + [0.1, 0.0, 0.0]
     R = G @ R_true
-    ep, er = aligned_errors(p, R, p_true, R_true)
+    r = ape(p_true, R_true, p, R, "se3")
+    ep, er = r["translation_m"], r["rotation_deg"]
     assert 0.002 < np.sqrt(np.mean(ep ** 2)) < 0.0045 and er.max() < 0.05

@@ -70,14 +70,6 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple
     return R, mu_d - s * R @ mu_s, s
 
 
-def aligned_errors(p: np.ndarray, R: np.ndarray, p_true: np.ndarray, R_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Position (m) and rotation (deg) errors after the SE(3) alignment of the
-    estimated positions onto the true ones (evo's ``--align``)."""
-    Ra, ta, _ = umeyama(p, p_true)
-    ep, er, _ = pose_errors(p @ Ra.T + ta, Ra @ R, p_true, R_true)
-    return ep, er
-
-
 # -- trajectory metrics (agrumi evaluate / ape), evo's definitions ---------------------------
 def associate(t_ref: np.ndarray, t_est: np.ndarray, max_diff: float = 0.01, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs (i_ref, i_est) of nearest timestamps within ``max_diff``,

@@ -86,11 +86,6 @@ class FusedTrajectory:
 
 
 # -- SO(3) helpers, vectorised -----------------------------------------------------------
-def so3_exp(phi: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N,3,3) of rotation vectors (N,3)."""
-    return Rotation.from_rotvec(phi).as_matrix()
-
-
 def so3_log(R: np.ndarray) -> np.ndarray:
     """Rotation vectors (N,3) of rotation matrices (N,3,3)."""
     return Rotation.from_matrix(R).as_rotvec()

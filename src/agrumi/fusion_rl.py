@@ -86,10 +86,6 @@ def euler_rate_matrix(rpy: np.ndarray) -> np.ndarray:
     return np.array([[cy * cp, -sy, 0.0], [sy * cp, cy, 0.0], [-sp, 0.0, 1.0]])
 
 
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 def level_rotation(g_world: np.ndarray) -> np.ndarray:
     """R_L_W: the smallest rotation that takes the world's gravity to -z."""
     R, _ = Rotation.align_vectors([[0.0, 0.0, -1.0]], [g_world / np.linalg.norm(g_world)])
