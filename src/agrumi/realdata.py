@@ -48,6 +48,41 @@ def read_umi_aruco_config(path: str | Path) -> tuple[str, dict[int, float], floa
         raise ConfigError(f"{path}: marker_size_map: expected id: size in metres") from None
 
 
+@dataclass(frozen=True)
+class UmiMarkers:
+    """UMI's marker ids and sizes: its aruco_config.yaml, or UMI's defaults."""
+
+    dictionary: str = "DICT_4X4_50"
+    sizes: tuple[tuple[int, float], ...] = ((0, 0.016), (1, 0.016), (2, 0.06), (3, 0.06), (4, 0.06), (5, 0.06), (12, 0.16))
+    default_size: float = 0.16
+
+    @classmethod
+    def read(cls, path: str | Path | None) -> "UmiMarkers":
+        if path is None:
+            return cls()
+        name, sizes, default = read_umi_aruco_config(path)
+        return cls(name, tuple(sorted(sizes.items())), default)
+
+    def size(self, marker_id: int) -> float:
+        return dict(self.sizes).get(marker_id, self.default_size)
+
+    def marker(self, marker_id: int) -> dict:
+        return {"id": marker_id, "size_m": self.size(marker_id)}
+
+    def storage(self) -> dict:
+        """The first of UMI's table-marker ids the config lists (12 if none)."""
+        ids = dict(self.sizes)
+        return self.marker(next((i for i in UMI_STORAGE_IDS if i in ids), 12))
+
+
+def _imu_block(path: str, rate_hz: float) -> dict:
+    """session.yaml's onboard.imu for a GoPro in UMI's mount."""
+    from .imu import UMI_GOPRO_T_IMU_CAM
+
+    return {"source": "json", "path": path, "rate_hz": rate_hz, "T_imu_cam": {"matrix": UMI_GOPRO_T_IMU_CAM.tolist()},
+            "time_offset_s": 0.0, "noise": ImuNoise().model_dump()}
+
+
 def _rel(path: Path, root: Path) -> str:
     """A path relative to the session folder (videos are referenced, never copied)."""
     return os.path.relpath(Path(path).resolve(), root.resolve())
@@ -59,7 +94,6 @@ def run_init(session_dir: str | Path, onboard: str | Path, externals: dict[str, 
     """Make ``session_dir`` with a session.yaml for these videos; returns its path."""
     from .camera import UMI_GOPRO_2_7K
     from .gopro import run_imu
-    from .imu import UMI_GOPRO_T_IMU_CAM
 
     root = Path(session_dir)
     if (root / "session.yaml").exists():
@@ -83,11 +117,7 @@ def run_init(session_dir: str | Path, onboard: str | Path, externals: dict[str, 
     else:
         intr_rel = "calibration/gopro_intrinsics_2_7k.json"
         formats.write_openicc_intrinsics(root / intr_rel, UMI_GOPRO_2_7K, 59.94005994005994)
-    dictionary, sizes, default_size = ("DICT_4X4_50", {0: 0.016, 1: 0.016, 2: 0.06, 3: 0.06, 4: 0.06, 5: 0.06, 12: 0.16}, 0.16)
-    if aruco_config is not None:
-        dictionary, sizes, default_size = read_umi_aruco_config(aruco_config)
-    size = lambda i: sizes.get(i, default_size)  # noqa: E731
-    storage = next((i for i in UMI_STORAGE_IDS if i in sizes), 12)
+    um = UmiMarkers.read(aruco_config)
     mount = f"{PLACEHOLDER}: the tag's pose in this camera's frame, from the mount (docs/real-data.md)"
     cfg = {
         "format_version": 1,
@@ -97,19 +127,18 @@ def run_init(session_dir: str | Path, onboard: str | Path, externals: dict[str, 
             "video": _rel(onboard, root),
             "intrinsics": intr_rel,
             **({"gripper_calibration": _rel(gripper_calibration, root)} if gripper_calibration else {}),
-            "imu": {"source": "json", "path": "onboard/imu_data.json", "rate_hz": round(float(g.rates_hz["GYRO"]), 3),
-                    "T_imu_cam": {"matrix": UMI_GOPRO_T_IMU_CAM.tolist()}, "time_offset_s": 0.0, "noise": ImuNoise().model_dump()},
+            "imu": _imu_block("onboard/imu_data.json", round(float(g.rates_hz["GYRO"]), 3)),
         },
         "gripper": {
-            "dictionary": dictionary,
-            "left_finger": {"id": UMI_FINGER_IDS[0], "size_m": size(UMI_FINGER_IDS[0])},
-            "right_finger": {"id": UMI_FINGER_IDS[1], "size_m": size(UMI_FINGER_IDS[1])},
-            "body_markers": [{"id": i, "size_m": size(i), "group": "cube",
+            "dictionary": um.dictionary,
+            "left_finger": um.marker(UMI_FINGER_IDS[0]),
+            "right_finger": um.marker(UMI_FINGER_IDS[1]),
+            "body_markers": [{**um.marker(i), "group": "cube",
                               "T_cam_marker": f"{PLACEHOLDER}: marker {i}'s pose in the on-board camera frame (docs/real-data.md)"}
                              for i in (2, 3, 4, 5)],
             "tcp_offset_m": f"{PLACEHOLDER}: the TCP (between the fingertips) in the on-board camera frame, metres",
         },
-        "storage_marker": {"id": storage, "size_m": size(storage)},
+        "storage_marker": um.storage(),
         "external_cameras": {
             name: {"video": _rel(v, root),
                    "intrinsics": f"{PLACEHOLDER}: run 'agrumi calibrate-camera {v} -o calibration/{name}_intrinsics.json'",
@@ -167,7 +196,7 @@ def run_check(session_path: str | Path, progress: ProgressFn = no_progress) -> C
     videos = [("onboard.video", onboard.get("video")), ("onboard.gripper_calibration", onboard.get("gripper_calibration"))]
     for name, cam in ((data.get("external_cameras") or {}) if isinstance(data, dict) else {}).items():
         videos.append((f"external_cameras.{name}.video", (cam or {}).get("video")))
-    sizes = {}
+    sizes, durations = {}, {}
     for key, v in videos:
         if not isinstance(v, str) or not (root / v).is_file():
             continue  # already a problem above (or optional and absent)
@@ -175,7 +204,7 @@ def run_check(session_path: str | Path, progress: ProgressFn = no_progress) -> C
         if err:
             rep.problems.append(f"{file}: {key}: not a readable video ({err})")
             continue
-        sizes[key] = wh
+        sizes[key], durations[key] = wh, dur
         rep.info.append(f"{key}: {v}: {wh[0]}x{wh[1]}, {fps:.3f} fps, {dur:.1f} s")
         if not 10 <= fps <= 300:
             rep.problems.append(f"{file}: {key}: {fps:.2f} fps is implausible (expected 10-300)")
@@ -188,9 +217,8 @@ def run_check(session_path: str | Path, progress: ProgressFn = no_progress) -> C
                 rep.info.append(f"onboard.imu: {name}: {len(s.t_s)} samples, {s.rate_hz:.1f} Hz, {s.t_s[0]:.3f} to {s.t_s[-1]:.3f} s")
                 if not 50 <= s.rate_hz <= 2000:
                     rep.problems.append(f"{file}: onboard.imu: the {name} runs at {s.rate_hz:.1f} Hz (expected 50-2000)")
-            ob = next((x for x in rep.info if x.startswith("onboard.video:")), None)
-            if ob is not None:
-                dur = float(ob.rsplit(",", 1)[1].strip().split()[0])
+            dur = durations.get("onboard.video")
+            if dur:
                 cover = (min(d.gyro.t_s[-1], dur) - max(d.gyro.t_s[0], 0.0)) / dur
                 if cover < 0.9:
                     rep.problems.append(f"{file}: onboard.imu: covers {cover:.0%} of the on-board video (expected 90 % or more)")
@@ -236,7 +264,6 @@ def run_init_from_umi(session_dir: str | Path, umi_dir: str | Path, progress: Pr
     listed (a UMI session has none): ``segment`` and ``evaluate --orbslam
     demos/.../camera_trajectory.csv`` run on it. Returns the session.yaml paths."""
     from .camera import UMI_GOPRO_2_7K
-    from .imu import UMI_GOPRO_T_IMU_CAM
 
     umi, out = Path(umi_dir), Path(session_dir)
     demos = sorted(d for d in (umi / "demos").glob("demo_*") if (d / "raw_video.mp4").is_file())
@@ -246,9 +273,7 @@ def run_init_from_umi(session_dir: str | Path, umi_dir: str | Path, progress: Pr
         raise InputError(f"{out}: exists and is not empty; init never overwrites (choose another folder)")
     cal = sorted((umi / "demos").glob("gripper_calibration_*/raw_video.mp4"))
     aruco = umi / "aruco_config.yaml"
-    dictionary, sizes, default_size = read_umi_aruco_config(aruco) if aruco.is_file() else (
-        "DICT_4X4_50", {0: 0.016, 1: 0.016, 12: 0.16}, 0.16)
-    size = lambda i: sizes.get(i, default_size)  # noqa: E731
+    um = UmiMarkers.read(aruco if aruco.is_file() else None)
     written = []
     for k, demo in enumerate(demos):
         progress("init", k, len(demos))
@@ -266,14 +291,11 @@ def run_init_from_umi(session_dir: str | Path, umi_dir: str | Path, progress: Pr
             "onboard": {
                 "video": _rel(demo / "raw_video.mp4", root), "intrinsics": "calibration/gopro_intrinsics_2_7k.json",
                 **({"gripper_calibration": _rel(cal[0], root)} if cal else {}),
-                "imu": {"source": "json", "path": _rel(imu_json, root), "rate_hz": 200.0,
-                        "T_imu_cam": {"matrix": UMI_GOPRO_T_IMU_CAM.tolist()}, "time_offset_s": 0.0,
-                        "noise": ImuNoise().model_dump()},
+                "imu": _imu_block(_rel(imu_json, root), 200.0),
             },
-            "gripper": {"dictionary": dictionary, "left_finger": {"id": 0, "size_m": size(0)},
-                        "right_finger": {"id": 1, "size_m": size(1)}, "tcp_offset_m": list(UMI_TCP_OFFSET_M)},
-            "storage_marker": {"id": next((i for i in UMI_STORAGE_IDS if i in sizes), 12),
-                               "size_m": size(next((i for i in UMI_STORAGE_IDS if i in sizes), 12))},
+            "gripper": {"dictionary": um.dictionary, "left_finger": um.marker(UMI_FINGER_IDS[0]),
+                        "right_finger": um.marker(UMI_FINGER_IDS[1]), "tcp_offset_m": list(UMI_TCP_OFFSET_M)},
+            "storage_marker": um.storage(),
             "external_cameras": {},
             "thresholds": dict(DEFAULT_THRESHOLDS),
             "output_dir": "output",
