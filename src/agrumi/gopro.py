@@ -25,6 +25,7 @@ import numpy as np
 
 from .errors import FormatError
 from .imu import ImuData, ImuStream, gpmf_linear_timing, gpmf_stmp_times
+from .progress import ProgressFn, no_progress
 
 STREAMS = {"ACCL": "Accelerometer", "GYRO": "Gyroscope"}
 
@@ -37,10 +38,20 @@ class GoproTelemetry:
     start_time: _dt.datetime | None  # the MP4 creation date with the timecode's time of day, as UMI computes it
     fps: float
     timing: str  # "stmp" or "linear fit"
-    rates_hz: dict = field(default_factory=dict)
-    n_samples: dict = field(default_factory=dict)
     #: each stream's MTRX (identity when the camera has none)
     matrices: dict = field(default_factory=dict)
+
+    def _streams(self) -> dict[str, ImuStream]:
+        return {"ACCL": self.imu.accel, "GYRO": self.imu.gyro}
+
+    @property
+    def rates_hz(self) -> dict[str, float]:
+        """The measured rate of each stream."""
+        return {k: s.rate_hz for k, s in self._streams().items()}
+
+    @property
+    def n_samples(self) -> dict[str, int]:
+        return {k: len(s.t_s) for k, s in self._streams().items()}
 
     def umi_axes(self) -> ImuData:
         """The values in the axis order of UMI's imu_data.json: gopro-telemetry
@@ -124,7 +135,7 @@ def read_gopro_telemetry(path: str | Path) -> GoproTelemetry:
     if len(payloads) != len(t_in):
         raise FormatError(f"{path}: {len(payloads)} GPMF payloads with IMU data but {len(t_in)} 'GoPro MET' samples in the MP4")
     serial = next((str(e["Default"].get("0x4341534e")) for e in entries if "Default" in e and "0x4341534e" in e["Default"]), None)
-    streams, rates, counts_out, mats, timing = {}, {}, {}, {}, "linear fit"
+    streams, mats, timing = {}, {}, "linear fit"
     base = None
     for key, name in STREAMS.items():
         vals, counts, stmp = [], [], []
@@ -163,16 +174,14 @@ def read_gopro_telemetry(path: str | Path) -> GoproTelemetry:
             first, rate = gpmf_linear_timing(counts[has], t_out[has])
             t = first + np.arange(int(counts.sum())) / rate
         streams[key] = ImuStream(t, np.concatenate(vals))
-        rates[key] = streams[key].rate_hz
-        counts_out[key] = int(len(t))
     maker, model = str(parser.camera or ""), str(parser.model or "")
     camera = model if model.startswith(maker) else f"{maker} {model}".strip()
     return GoproTelemetry(ImuData(accel=streams["ACCL"], gyro=streams["GYRO"]), camera,
-                          serial, start_time(meta, vmeta, fps), fps, timing, rates, counts_out, mats)
+                          serial, start_time(meta, vmeta, fps), fps, timing, mats)
 
 
 def run_imu(video: str | Path, out_json: str | Path | None = None, out_csv: str | Path | None = None,
-            axes: str = "umi", progress=None) -> GoproTelemetry:
+            axes: str = "umi", progress: ProgressFn = no_progress) -> GoproTelemetry:
     """``agrumi imu``: the GoPro's IMU to UMI's ``imu_data.json`` (and optionally
     a CSV of t,wx,wy,wz,ax,ay,az at the gyro's instants, the accelerometer
     interpolated there: the format ``agrumi fuse`` reads). ``axes`` "umi"
@@ -186,11 +195,9 @@ def run_imu(video: str | Path, out_json: str | Path | None = None, out_csv: str 
     for p in (out_json, out_csv):
         if p is not None and Path(p).resolve() == video.resolve():
             raise FormatError(f"{p}: the output would overwrite the video; choose another path")
-    if progress:
-        progress("imu", 0, 2)
+    progress("imu", 0, 2)
     g = read_gopro_telemetry(video)
-    if progress:
-        progress("imu", 1, 2)
+    progress("imu", 1, 2)
     start = g.start_time or _dt.datetime(1970, 1, 1, tzinfo=_dt.timezone.utc)
     data = g.umi_axes() if axes == "umi" else g.imu
     if out_json is not None:
@@ -199,8 +206,7 @@ def run_imu(video: str | Path, out_json: str | Path | None = None, out_csv: str 
         gy, ac = data.gyro, data.accel
         acc = np.stack([np.interp(gy.t_s, ac.t_s, ac.values[:, j]) for j in range(3)], axis=1)
         formats.write_csv(out_csv, formats.IMU_CSV_COLUMNS, np.column_stack([gy.t_s, gy.values, acc]))
-    if progress:
-        progress("imu", 2, 2)
+    progress("imu", 2, 2)
     return g
 
 
@@ -268,7 +274,7 @@ def _read_raw(path: Path) -> GoproTelemetry:
     except FileNotFoundError:
         raise FormatError(f"{path}: file not found") from None
     payloads = parse_gpmf(buf, str(path))
-    streams, rates, counts_out = {}, {}, {}
+    streams = {}
     for key, name in STREAMS.items():
         ps = [p[key] for p in payloads if key in p]
         if len(ps) < 2 or any(p["stmp_us"] is None for p in ps):
@@ -277,6 +283,5 @@ def _read_raw(path: Path) -> GoproTelemetry:
         stmp = np.array([p["stmp_us"] for p in ps], float) * 1e-6
         t = gpmf_stmp_times(counts, stmp) - stmp[0]
         streams[key] = ImuStream(t, np.concatenate([p["values"] for p in ps]))
-        rates[key], counts_out[key] = streams[key].rate_hz, int(counts.sum())
     return GoproTelemetry(ImuData(accel=streams["ACCL"], gyro=streams["GYRO"]), "GoPro (raw GPMF)", None, None,
-                          float("nan"), "stmp", rates, counts_out)
+                          float("nan"), "stmp")
