@@ -16,9 +16,9 @@ evo is GPL and a test-only dependency (``pip install -e '.[test]'``).
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from pathlib import Path
+
+from common import timed
 
 from agrumi.evaluate import markdown_table, run_ape, run_evaluate
 
@@ -39,15 +39,6 @@ def evo_ape(ref: Path, est: Path, align: str) -> dict:
     return m.get_all_statistics()
 
 
-def timed(fn, repeat: int):
-    times, out = [], None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return out, statistics.median(times)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("session", nargs="?", type=Path)
@@ -59,8 +50,8 @@ def main() -> None:
         print("| alignment | tool | " + " | ".join(f"{s} (m)" for s in STATS) + " | time (s) |")
         print("|---" * (len(STATS) + 3) + "|")
         for align in ("se3", "sim3"):
-            ours, t_ours = timed(lambda: run_ape(ref, est, alignment=align)["translation_m"], a.repeat)
-            theirs, t_evo = timed(lambda: evo_ape(ref, est, align), a.repeat)
+            t_ours, ours = timed(lambda: run_ape(ref, est, alignment=align)["translation_m"], a.repeat)
+            t_evo, theirs = timed(lambda: evo_ape(ref, est, align), a.repeat)
             for tool, st, t in (("agrumi", ours, t_ours), ("evo", theirs, t_evo)):
                 print(f"| {align} | {tool} | " + " | ".join(f"{st[s]:.6f}" for s in STATS) + f" | {t:.3f} |")
             diff = max(abs(ours[s] - theirs[s]) for s in STATS)
@@ -69,7 +60,7 @@ def main() -> None:
     else:
         print(f"({TRAJ} not found: the evo comparison is skipped)\n")
     if a.session:
-        res, t = timed(lambda: run_evaluate(a.session), 1)
+        t, res = timed(lambda: run_evaluate(a.session), 1)
         print(f"# agrumi evaluate on {a.session.name}: {t:.1f} s (every track method computed, figures drawn)\n")
         print(markdown_table(res))
 

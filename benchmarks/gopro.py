@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 from pathlib import Path
 
 import numpy as np
+from common import timed
 
 from agrumi.gopro import read_gopro_telemetry
 
@@ -29,11 +28,7 @@ def main() -> None:
     print("| clip | timing | stream | samples (agrumi / gpmfdemo) | max value difference | max time difference (ms) | rate (Hz) | time (s) |")
     print("|---|---|---|---|---|---|---|---|")
     for clip in ("karma", "max-heromode"):
-        times = []
-        for _ in range(a.repeat):
-            t0 = time.perf_counter()
-            g = read_gopro_telemetry(DATA / f"{clip}.mp4")
-            times.append(time.perf_counter() - t0)
+        t_med, g = timed(lambda c=clip: read_gopro_telemetry(DATA / f"{c}.mp4"), a.repeat)
         for key, s in (("ACCL", g.imu.accel), ("GYRO", g.imu.gyro)):
             r = ref[f"{clip}/{key}"]
             vals = np.loadtxt(DATA / f"gpmfdemo_{clip}_{key}.csv", delimiter=",")
@@ -41,7 +36,7 @@ def main() -> None:
             dv = np.abs(s.values - vals).max() if len(vals) == len(s.t_s) else float("nan")
             dt = np.abs(s.t_s - t_ref).max() * 1e3 if len(t_ref) == len(s.t_s) else float("nan")
             print(f"| {clip} | {g.timing} | {key} | {len(s.t_s)} / {r['n']} | {dv:.5f} | {dt:.4f} | {g.rates_hz[key]:.3f} | "
-                  f"{statistics.median(times):.3f} |")
+                  f"{t_med:.3f} |")
 
 
 if __name__ == "__main__":

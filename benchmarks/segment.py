@@ -19,15 +19,14 @@ the baseline's time over that.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import av
 import cv2
 import numpy as np
+from common import timed
 
 from agrumi.config import load_session
 from agrumi.markers import aruco_dictionary, aruco_object_corners, detect_aruco
@@ -61,15 +60,6 @@ def umi_baseline(session, video: Path, ids: dict[int, float]) -> list[dict]:
                 tags[mid] = {"rvec": rvec.ravel(), "tvec": tvec.ravel(), "corners": corners}
             out.append(tags)
     return out
-
-
-def timed(fn, repeat: int):
-    times, result = [], None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        result = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), result
 
 
 def compare(base: list[dict], ours: list[dict], finger_ids) -> tuple[float, float]:
