@@ -262,8 +262,13 @@ def write_tum(path: str | Path, t_s: np.ndarray, xyz: np.ndarray, quat_xyzw: np.
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t (N,), xyz (N,3), quat_xyzw (N,4)) of a TUM file; '#' lines are comments."""
     path = Path(path)
-    text = _read_text(path)
-    rows = []
+    a, _ = _parse_tum(path, _read_text(path))
+    return a[:, 0], a[:, 1:4], a[:, 4:8]
+
+
+def _parse_tum(path: Path, text: str) -> tuple[np.ndarray, np.ndarray]:
+    """(N,8) rows of a TUM text and the line number of each."""
+    rows, lines = [], []
     for i, line in enumerate(text.splitlines(), 1):
         s = line.strip()
         if not s or s.startswith("#"):
@@ -275,10 +280,10 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             rows.append([float(p) for p in parts])
         except ValueError:
             raise FormatError(f"{path}: line {i}: not a number in {s!r}") from None
+        lines.append(i)
     if not rows:
         raise FormatError(f"{path}: no poses")
-    a = np.array(rows)
-    return a[:, 0], a[:, 1:4], a[:, 4:8]
+    return np.array(rows), np.array(lines)
 
 
 #: UMI's ORB-SLAM3 trajectory header (scripts_slam_pipeline reads it with pandas)
@@ -558,12 +563,11 @@ def read_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray
     POSE_COV_COLUMNS after it, or a TUM file. (t, xyz, unit quat_xyzw, (N,6,6)
     covariance over [position, world rotation vector] or None)."""
     path = Path(path)
-    first = _read_text(path).split("\n", 1)[0].strip()
+    text = _read_text(path)
+    first = text.split("\n", 1)[0].strip()
     if not first.startswith("t,"):
-        t, xyz, q = read_tum(path)
-        lines = np.array([i for i, line in enumerate(_read_text(path).splitlines(), 1)
-                          if line.strip() and not line.strip().startswith("#")])
-        return t, xyz, check_unit_quaternions(path, q, lines), None
+        a, lines = _parse_tum(path, text)
+        return a[:, 0], a[:, 1:4], check_unit_quaternions(path, a[:, 4:8], lines), None
     header = first.split(",")
     for extra, what in (([], ""), (POSE_STD_COLUMNS, " + std"), (POSE_COV_COLUMNS, " + cov")):
         if header == POSE_CSV_COLUMNS + extra:
