@@ -11,17 +11,24 @@ method is timed (median of --repeat) with the queries at the on-board frames
 (60 Hz, what ``agrumi track`` asks for) and at the pose timestamps; the errors
 against the synthetic truth show that the run is not a broken one. An
 untimed warm-up call per method loads numba's compiled kernels first (they
-compile once per install, about 20 s).
+compile once per install); its time is printed, and with ``--cold`` (an
+empty numba cache) it is the compile time. User and system CPU time show
+where the wall time goes.
 
     python benchmarks/fusion_speed.py [--minutes 10] [--repeat 3]
 """
 
 import os
+import sys
+import tempfile
 
 for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_v] = "1"  # before numpy is imported
+if "--cold" in sys.argv:  # an empty numba cache: the warm-up call compiles the kernels
+    os.environ["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="agrumi-numba-")
 
 import argparse
+import resource
 import statistics
 import time
 
@@ -122,6 +129,7 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--methods", nargs="*", help="a subset of the methods (default all)")
+    ap.add_argument("--cold", action="store_true", help="start from an empty numba cache, so the warm-up time is the compile time")
     a = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
@@ -132,20 +140,26 @@ def main() -> None:
     for label, tq in ((f"on-board frames ({FRAME_HZ:g} Hz)", np.arange(0, T, 1 / FRAME_HZ)), ("pose timestamps", meas.t)):
         p_true, R_true = camera_pose(tq)
         print(f"## queries at the {label}: {len(tq)}\n")
-        print("| method | time (s) | x real time | position RMSE (mm) | rotation RMSE (deg) |")
-        print("|---|---|---|---|---|")
+        print("| method | time (s) | x real time | user CPU (s) | system (s) | position RMSE (mm) | rotation RMSE (deg) "
+              "| warm-up call (s) |")
+        print("|---|---|---|---|---|---|---|---|")
         for name in a.methods or table:
+            t0 = time.perf_counter()
             table[name](imu, meas, tq[:100], UMI_GOPRO_T_IMU_CAM, nm)  # warm-up: numba's kernels load (or compile) here
-            times = []
+            warm = time.perf_counter() - t0
+            times, user, system = [], [], []
             for _ in range(a.repeat):
-                t0 = time.perf_counter()
+                r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
                 p, R = table[name](imu, meas, tq, UMI_GOPRO_T_IMU_CAM, nm)
                 times.append(time.perf_counter() - t0)
+                r1 = resource.getrusage(resource.RUSAGE_SELF)
+                user.append(r1.ru_utime - r0.ru_utime)
+                system.append(r1.ru_stime - r0.ru_stime)
             s = statistics.median(times)
             ep = np.linalg.norm(p - p_true, axis=1)
             er = np.degrees(Rotation.from_matrix(R @ np.swapaxes(R_true, 1, 2)).magnitude())
-            print(f"| {name} | {s:.2f} | {T / s:.0f} | {np.sqrt(np.mean(ep ** 2)) * 1e3:.2f} | "
-                  f"{np.sqrt(np.mean(er ** 2)):.3f} |", flush=True)
+            print(f"| {name} | {s:.2f} | {T / s:.0f} | {statistics.median(user):.2f} | {statistics.median(system):.2f} | "
+                  f"{np.sqrt(np.mean(ep ** 2)) * 1e3:.2f} | {np.sqrt(np.mean(er ** 2)):.3f} | {warm:.1f} |", flush=True)
         print()
 
 
