@@ -345,11 +345,23 @@ def preintegrate(imu: ImuSamples, t_events: np.ndarray, bg0: np.ndarray, ba0: np
 
 
 @njit(cache=True)
+def _left9(D, M1, M2, h, X, out):
+    """out = A X for the pre-integration's noise transition A (see below), by
+    its blocks: most of A is zero or the identity."""
+    for j in range(9):
+        for i in range(3):
+            c0, c1, c2 = X[0, j], X[1, j], X[2, j]
+            out[i, j] = D[i, 0] * c0 + D[i, 1] * c1 + D[i, 2] * c2
+            out[3 + i, j] = M1[i, 0] * c0 + M1[i, 1] * c1 + M1[i, 2] * c2 + X[3 + i, j]
+            out[6 + i, j] = M2[i, 0] * c0 + M2[i, 1] * c1 + M2[i, 2] * c2 + h * X[3 + i, j] + X[6 + i, j]
+
+
+@njit(cache=True)
 def _preintegrate_pieces(seg, h, w, a, qg, qa, dR, dv, dp, dR_dbg, dv_dba, dv_dbg, dp_dba, dp_dbg, cov):
     """Forster's recursion over the pieces in time order, restarting at each
     interval, into the given arrays (dR identity, the rest zero)."""
     I3 = np.eye(3)
-    A = np.eye(9)
+    B, C = np.empty((9, 9)), np.empty((9, 9))
     for k in range(len(h)):
         e, hk, h2 = seg[k], h[k], 0.5 * h[k] * h[k]
         Rk = dR[e].copy()
@@ -357,12 +369,11 @@ def _preintegrate_pieces(seg, h, w, a, qg, qa, dR, dv, dp, dR_dbg, dv_dba, dv_db
         Rax = _mm3(Rk, _skew3(a[k]))
         dRk = _exp3(w[k] * hk)
         Jr = I3 - 0.5 * _skew3(w[k] * hk)
-        # noise propagation, state [dphi, dv, dp] (Forster eq. 62)
-        A[0:3, 0:3] = dRk.T
-        A[3:6, 0:3] = -Rax * hk
-        A[6:9, 0:3] = -Rax * h2
-        A[6:9, 3:6] = I3 * hk
-        C = A @ cov[e] @ A.T
+        # noise propagation, state [dphi, dv, dp] (Forster eq. 62): C = A cov A^T,
+        # as A (A cov)^T, with A = [dRk^T 0 0; -Rax h I 0; -Rax h^2/2 hI I]
+        D, M1, M2 = dRk.T.copy(), -Rax * hk, -Rax * h2
+        _left9(D, M1, M2, hk, cov[e], B)
+        _left9(D, M1, M2, hk, B.T, C)
         # white noise of density q over a piece of length h: covariance q / h on
         # the rate, through B_g = [Jr h; 0; 0] and B_a = [0; Rk h; Rk h^2/2]
         # (Rk Rk^T = I, so B_a B_a^T needs no product)
@@ -466,6 +477,53 @@ def _transition(x, R, d, dR0, dv0, dp0, dR_dbg, dv_dba, dv_dbg, dp_dba, dp_dbg, 
 
 
 @njit(cache=True)
+def _propagate(F, P, Q, FP, out):
+    """out = F P F^T + Q, and FP = F P, for a transition whose rows 9: are the
+    identity's (only p, v and theta move): half the flops of the dense products.
+    ``out`` may be ``P``."""
+    FP[9:18, :] = P[9:18, :]
+    FP[0:9, :] = 0.0
+    for i in range(9):
+        for k in range(18):
+            f = F[i, k]
+            for j in range(18):
+                FP[i, j] += f * P[k, j]
+    for i in range(18):
+        for j in range(9):
+            s = 0.0
+            for k in range(18):
+                s += FP[i, k] * F[j, k]
+            out[i, j] = s + Q[i, j]
+        for j in range(9, 18):
+            out[i, j] = FP[i, j] + Q[i, j]
+
+
+@njit(cache=True)
+def _chol_solve(A, B):
+    """A^-1 B for a symmetric positive definite A, by its Cholesky factor."""
+    L = np.linalg.cholesky(A)
+    n, m = B.shape
+    Y = B.copy()
+    for i in range(n):  # L Y = B
+        for k in range(i):
+            lik = L[i, k]
+            for j in range(m):
+                Y[i, j] -= lik * Y[k, j]
+        inv = 1.0 / L[i, i]
+        for j in range(m):
+            Y[i, j] *= inv
+    for i in range(n - 1, -1, -1):  # L^T X = Y
+        for k in range(i + 1, n):
+            lki = L[k, i]
+            for j in range(m):
+                Y[i, j] -= lki * Y[k, j]
+        inv = 1.0 / L[i, i]
+        for j in range(m):
+            Y[i, j] *= inv
+    return Y
+
+
+@njit(cache=True)
 def _eskf_forward(times, kind, dts, dR, dv, dp, dR_dbg, dv_dba, dv_dbg, dp_dba, dp_dbg, pcov,
                   mp, mR, mcov, R_ic, t_ic, x0, R0, P0, qba, qbg, gate, gate_reset,
                   Xpost, Rpost, Ppost, Xprior, Rprior, since):
@@ -478,16 +536,13 @@ def _eskf_forward(times, kind, dts, dR, dv, dp, dR_dbg, dv_dba, dv_dbg, dp_dba, 
     x, R, P = x0.copy(), R0.copy(), P0.copy()
     Xpost[0], Rpost[0], Ppost[0] = x, R, P
     Xprior[0], Rprior[0] = x, R
-    H = np.zeros((6, 18))
-    H[0:3, 0:3] = np.eye(3)
-    H[3:6, 6:9] = np.eye(3)
-    I18 = np.eye(18)
+    FP = np.empty((18, 18))
     last = -np.inf
     accepted = rejected = run = 0
     for k in range(E):
         x, R, F, Q = _transition(x, R, dts[k], dR[k], dv[k], dp[k], dR_dbg[k], dv_dba[k], dv_dbg[k], dp_dba[k],
                                  dp_dbg[k], pcov[k], qba, qbg)
-        P = F @ P @ F.T + Q
+        _propagate(F, P, Q, FP, P)
         Xprior[k + 1], Rprior[k + 1] = x, R
         j = kind[k]
         if j >= 0:
@@ -496,9 +551,16 @@ def _eskf_forward(times, kind, dts, dR, dv, dp, dR_dbg, dv_dba, dv_dbg, dp_dba, 
             r = np.empty(6)
             r[0:3] = mp[j] - (x[0:3] + lever)
             r[3:6] = _log3(_mm3(mR[j], _mm3(R, R_ic).T))
-            H[0:3, 6:9] = -_skew3(lever)
-            PHt = P @ H.T
-            S_inv = np.linalg.inv(H @ PHt + mcov[j])
+            # H = [I 0 -[lever]x 0 ...; 0 0 I 0 ...]: P H^T from P's columns without a product
+            Lx = _skew3(lever)  # H's block is -[lever]x, and its transpose is +[lever]x
+            Pth = np.ascontiguousarray(P[:, 6:9])
+            PHt = np.empty((18, 6))
+            PHt[:, 0:3] = P[:, 0:3] + Pth @ Lx
+            PHt[:, 3:6] = Pth
+            S = np.empty((6, 6))
+            S[0:3, :] = PHt[0:3, :] - Lx @ np.ascontiguousarray(PHt[6:9, :])
+            S[3:6, :] = PHt[6:9, :]
+            S_inv = np.linalg.inv(S + mcov[j])
             if r @ S_inv @ r <= gate or run >= gate_reset:
                 K = PHt @ S_inv
                 dx = K @ r
@@ -506,8 +568,10 @@ def _eskf_forward(times, kind, dts, dR, dv, dp, dR_dbg, dv_dba, dv_dbg, dp_dba, 
                 x[0:6] += dx[0:6]
                 x[6:15] += dx[9:18]
                 R = _mm3(_exp3(dx[6:9]), R)
-                IKH = I18 - K @ H
-                P = IKH @ P @ IKH.T + K @ mcov[j] @ K.T  # Joseph form: stays symmetric positive
+                # with the optimal gain the Joseph form equals P - K H P; it is
+                # written so, and made symmetric, at a tenth of the flops
+                P = P - K @ PHt.T
+                P = 0.5 * (P + P.T)
                 last = times[k]
                 accepted += 1
                 run = 0
@@ -524,13 +588,13 @@ def _rts_backward(Xs, Rs, Ps, Xprior, Rprior, dts, dR, dv, dp, dR_dbg, dv_dba, d
     """Rauch-Tung-Striebel on the error state, about the filter's estimates, in
     place: (Xs, Rs, Ps) come in as the posteriors and leave smoothed."""
     d = np.empty(18)
+    FP, Pp = np.empty((18, 18)), np.empty((18, 18))
     for k in range(len(Xs) - 2, -1, -1):
         # the transition from the filter's posterior k (Xs[k] is still that: it is smoothed below)
         _, _, F, Q = _transition(Xs[k], Rs[k], dts[k], dR[k], dv[k], dp[k], dR_dbg[k], dv_dba[k], dv_dbg[k],
                                  dp_dba[k], dp_dbg[k], pcov[k], qba, qbg)
-        FP = F @ Ps[k]
-        Pp = FP @ F.T + Q  # the prior covariance, as the filter had it
-        C = np.linalg.solve(Pp, FP).T  # P_k F^T Pp^-1 (both symmetric)
+        _propagate(F, Ps[k], Q, FP, Pp)  # the prior covariance, as the filter had it
+        C = _chol_solve(Pp, FP).T  # P_k F^T Pp^-1 (both symmetric)
         d[0:6] = Xs[k + 1, 0:6] - Xprior[k + 1, 0:6]
         d[6:9] = _log3(_mm3(Rs[k + 1], Rprior[k + 1].T))
         d[9:18] = Xs[k + 1, 6:15] - Xprior[k + 1, 6:15]
