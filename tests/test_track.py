@@ -58,15 +58,20 @@ def test_time_offset_from_exact_rates_is_exact(quick_session):
 
 def test_track_recovers_the_clock_offsets(demo_result):
     """time_offsets.json against the simulator's offsets: the cameras' clocks
-    relative to the IMU within 6 ms, and every offset to the session clock
-    within 10 ms (the paper preset, with 3x the storage-marker pixels, reaches
-    1.5 ms: docs/benchmarks.md)."""
+    relative to the IMU within 1.5 ms (the gyro attitude refinement; the rates
+    alone are 3-4 ms off here), and every offset to the session clock within
+    10 ms (the paper preset, with 3x the storage-marker pixels, reaches 1 ms:
+    docs/benchmarks.md)."""
     root = demo_result.session
     truth, cams = _truth(root)
     off = read_json(root / "output/time_offsets.json")
     assert abs(off["imu"]["time_offset_s"] - truth["time_offset_s"]) < 0.010, off["imu"]
     for cam, c in off["cameras"].items():
-        assert abs(c["relative_to_imu_s"] - (cams[cam] + truth["time_offset_s"])) < 0.006, (cam, c)
+        assert c["method"] == "gyro attitude", c
+        assert abs(c["relative_to_imu_s"] - (cams[cam] + truth["time_offset_s"])) < 0.0015, (cam, c)
+        # the rates' estimate is kept beside it, and was the worse
+        rates_err = abs(c["rates"]["relative_to_imu_s"] - (cams[cam] + truth["time_offset_s"]))
+        assert rates_err > abs(c["relative_to_imu_s"] - (cams[cam] + truth["time_offset_s"])), (cam, c)
         assert abs(c["clock_offset_s"] - cams[cam]) < 0.010, (cam, c)
         assert c["std_s"] > 0
     # the session.yaml value (0) is 25 ms off: the estimate is an improvement

@@ -211,7 +211,7 @@ def track(
             continue
         sd = f" +- {c['std_s'] * 1e3:.1f} ms" if c["std_s"] is not None else ""
         out.print(f"{cam} clock offset {c['clock_offset_s']:.4f} s{sd} (to the IMU's clock {c['relative_to_imu_s']:.4f} s "
-                  f"+- {c['relative_std_s'] * 1e3:.1f} ms)")
+                  f"+- {c['relative_std_s'] * 1e3:.1f} ms, {c['method']})")
     if r.gravity is not None:
         out.print(f"Gravity in the world frame {np.round(r.gravity, 3).tolist()} m/s^2; pose measurements used {r.accepted}, "
                   f"gated out {r.rejected}")

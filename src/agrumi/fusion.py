@@ -190,6 +190,8 @@ class OffsetEstimate:
     std_s: float
     n: int
     rms_rad_s: float
+    #: the gyro's constant bias the rates imply (rad/s), when they were compared with it
+    gyro_bias: np.ndarray | None = None
 
 
 def estimate_time_offset(t_gyro: np.ndarray, gyro: np.ndarray, t_a: np.ndarray, t_b: np.ndarray, rate: np.ndarray,
@@ -249,6 +251,7 @@ def estimate_time_offset(t_gyro: np.ndarray, gyro: np.ndarray, t_a: np.ndarray, 
     den = a - 2 * b + cc
     o = fine[k] + (0.5 * h * (a - cc) / den if den > 0 else 0.0)
     r, m = cost(o, keep)
+    bias = np.median(mean_gyro(o, m) - rate[m], axis=0)
     n = int(m.sum())
     sigma2 = np.sum(r ** 2) / max(3 * n - 4, 1)
     # the residual's derivative in o: (gyro(t_b + o) - gyro(t_a + o)) / span
@@ -256,7 +259,78 @@ def estimate_time_offset(t_gyro: np.ndarray, gyro: np.ndarray, t_a: np.ndarray, 
     gb = np.stack([np.interp(t_b[m] + o, t_gyro, gyro[:, j]) for j in range(3)], axis=1)
     J = (gb - ga) / span[m]
     std = float(np.sqrt(sigma2 / max(np.sum(J ** 2), 1e-12)))
-    return OffsetEstimate(float(o), std, n, float(np.sqrt(sigma2)))
+    return OffsetEstimate(float(o), std, n, float(np.sqrt(sigma2)), bias)
+
+
+def gyro_attitude(t_gyro: np.ndarray, gyro: np.ndarray, bias: np.ndarray):
+    """The gyro integrated from its first sample (bias removed): a function of
+    times (on the gyro's clock, inside its span) giving (n,3,3) rotations of
+    the gyro frame at those times relative to its first sample."""
+    w = gyro - bias
+    h = np.diff(t_gyro)
+    steps = Rotation.from_rotvec(0.5 * (w[1:] + w[:-1]) * h[:, None]).as_matrix()
+    R = np.empty((len(t_gyro), 3, 3))
+    R[0] = np.eye(3)
+    for k in range(len(h)):  # a product in time order: no vectorised form
+        R[k + 1] = R[k] @ steps[k]
+
+    def at(t: np.ndarray) -> np.ndarray:
+        k = np.clip(np.searchsorted(t_gyro, t, side="right") - 1, 0, len(h) - 1)
+        part = Rotation.from_rotvec(0.5 * (w[k] + w[k + 1]) * (t - t_gyro[k])[:, None]).as_matrix()
+        return R[k] @ part
+    return at
+
+
+def attitude_time_offset(t_gyro: np.ndarray, gyro: np.ndarray, bias: np.ndarray, t_pose: np.ndarray,
+                         R_world_gyro: np.ndarray, rot_var: np.ndarray, guess: float, span_s: float = 0.01,
+                         step_s: float = 0.001, window_s: float = 2.0) -> OffsetEstimate | None:
+    """Refine a pose source's time offset o (gyro time = pose time + o) against
+    the gyro's integrated attitude, with every pose rather than rates.
+
+    Rates difference pairs of rotations and need two or more markers to be
+    quiet enough; the attitude uses each pose once. Within a window of
+    ``window_s`` the poses' rotation (``R_world_gyro``, the gyro frame in the
+    world) times the integrated gyro's inverse is one constant rotation when o
+    is right; a wrong o leaves a residual of about omega * error that the
+    constant cannot absorb. o minimises the residuals weighted by the poses'
+    rotation variances (``rot_var``, rad^2), poses whose residual is far out
+    left out, over ``guess`` +- ``span_s``; a parabola and the curvature give
+    the value and its standard deviation. The gyro's clock alone times it, so
+    it does not lean on any other camera. None with fewer than 30 poses."""
+    at = gyro_attitude(t_gyro, gyro, bias)
+    lo, hi = t_gyro[0] + span_s + 0.05, t_gyro[-1] - span_s - 0.05
+    m = (t_pose + guess > lo) & (t_pose + guess < hi)
+    win = np.floor((t_pose - t_pose[0]) / window_s).astype(int)
+    m &= np.bincount(win, weights=m, minlength=win.max() + 1)[win] >= 3  # a window fits a rotation: 3 poses at least
+    if m.sum() < 30:
+        return None
+    tp, Rp, wt, wi = t_pose[m], R_world_gyro[m], 1.0 / rot_var[m], win[m]
+
+    def residuals(o: float) -> np.ndarray:
+        A = Rp @ np.swapaxes(at(tp + o), 1, 2)  # constant within a window when o is right
+        e = np.empty((len(tp), 3))
+        for w in np.unique(wi):
+            j = wi == w
+            U, _, Vt = np.linalg.svd(np.einsum("n,nij->ij", wt[j], A[j]))
+            R0 = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt  # the weighted chordal mean
+            e[j] = so3_log(np.einsum("ji,njk->nik", R0, A[j]))
+        return e
+
+    e0 = np.sum(residuals(guess) ** 2, axis=1) * wt
+    keep = e0 < 16 * np.median(e0)  # 4 robust sigmas: flipped or blurred poses out
+    grid = guess + np.arange(-span_s, span_s + step_s / 2, step_s)
+    cost = np.array([np.sum(np.sum(residuals(o)[keep] ** 2, axis=1) * wt[keep]) for o in grid])
+    k = int(np.clip(np.argmin(cost), 1, len(grid) - 2))
+    a, b, c = cost[k - 1], cost[k], cost[k + 1]
+    den = a - 2 * b + c
+    if den <= 0:
+        return None
+    o = grid[k] + 0.5 * step_s * (a - c) / den
+    n = int(keep.sum())
+    # cost ~ chi2: scaled by its value per degree of freedom, var(o) = 2 / cost''
+    scale = b / max(3 * n - 3 * len(np.unique(wi[keep])) - 1, 1)
+    std = float(np.sqrt(2 * scale / (den / step_s ** 2)))
+    return OffsetEstimate(float(o), std, n, float(np.sqrt(np.median(e0[keep] / wt[keep]))))
 
 
 def storage_clock_offset(t_onboard: np.ndarray, t_cam_storage: np.ndarray, t_pose: np.ndarray, p_pose: np.ndarray,

@@ -76,7 +76,7 @@ def run_demo(
         result.rig_errors, result.localize_errors = _trajectory_errors(session, rig.rig, loc)
     from .track import (
         METHODS,
-        estimate_offsets,
+        clock_offsets,
         load_track_inputs,
         track_with,
         write_track_outputs,
@@ -84,7 +84,7 @@ def run_demo(
 
     # every method on the same inputs and clock offsets; the default one's files are written
     inputs = load_track_inputs(out)
-    offsets = estimate_offsets(inputs)
+    offsets = clock_offsets(inputs)
     for k, method in enumerate(METHODS):
         progress("track", k, len(METHODS))
         tr = track_with(inputs, offsets, method)

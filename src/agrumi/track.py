@@ -25,7 +25,9 @@ from .fusion import (
     FusionOptions,
     ImuSamples,
     NoiseModel,
+    OffsetEstimate,
     PoseMeasurements,
+    attitude_time_offset,
     body_rates,
     check_imu,
     estimate_time_offset,
@@ -209,6 +211,68 @@ def estimate_offsets(inputs: TrackInputs, span_s: float = 10.0) -> dict:
     return offsets
 
 
+#: the attitude refinement searches this far around the rates' estimate, at least (s)
+REFINE_SPAN_S = 0.01
+#: and the integrated gyro is compared with the poses over windows this long (s)
+REFINE_WINDOW_S = 4.0
+
+
+def smoothed_gyro_bias(imu: ImuSamples, meas: PoseMeasurements, T_imu_body: np.ndarray, noise: NoiseModel) -> np.ndarray:
+    """The smoother's gyro bias at every IMU sample (IMU and poses on one clock).
+    It is far better than the rates' constant (0.3-0.5 against 1-10 mrad/s on
+    the presets), and poses a few ms off in time hardly move it: their error,
+    about omega times the shift, averages out."""
+    f = fuse(imu, meas, meas.t, T_imu_body, noise, FusionOptions(smooth=True))
+    return np.stack([np.interp(imu.t, meas.t, f.bias_gyro[:, j]) for j in range(3)], axis=1)
+
+
+def refine_offset(imu: ImuSamples, bias: np.ndarray, t: np.ndarray, R: np.ndarray, cov: np.ndarray,
+                  R_imu_body: np.ndarray, rates: OffsetEstimate) -> OffsetEstimate:
+    """The rates' offset (IMU time - pose time) refined against the gyro's
+    integrated attitude with every pose (``fusion.attitude_time_offset``); the
+    rates' estimate stands when the refinement has too few poses or no
+    minimum inside its span."""
+    span = float(np.clip(3 * rates.std_s, REFINE_SPAN_S, 0.05))
+    rot_var = np.trace(cov[:, 3:6, 3:6], axis1=1, axis2=2) / 3
+    a = attitude_time_offset(imu.t, imu.gyro, bias, t, R @ R_imu_body.T, rot_var, rates.offset_s,
+                             span_s=span, window_s=REFINE_WINDOW_S)
+    return rates if a is None else a
+
+
+def refine_offsets(inputs: TrackInputs, offsets: dict) -> dict:
+    """Each timed camera's offset refined against the gyro's attitude, with the
+    smoother's gyro bias from a first pass on the rates' offsets. On the
+    occlusion preset cam1, with few two-marker frames for rates, goes from
+    2.3 ms off to 0.2 ms off (docs/benchmarks.md)."""
+    imu, o_imu = inputs.imu, offsets["imu"]["time_offset_s"]
+    R_ic = inputs.T_imu_cam[:3, :3]
+    on_session = ImuSamples(imu.t - o_imu, imu.gyro, imu.accel)
+    bias = smoothed_gyro_bias(on_session, measurements(inputs.cameras, offsets), inputs.T_imu_cam, inputs.noise)
+    out = {"imu": offsets["imu"], "cameras": {}}
+    for cam, e in offsets["cameras"].items():
+        if e.get("clock_offset_s") is None:
+            out["cameras"][cam] = e
+            continue
+        c = inputs.cameras[cam]
+        rates = OffsetEstimate(e["relative_to_imu_s"], e["relative_std_s"], e["n_rates"], e["rms_rad_s"])
+        a = refine_offset(imu, bias, c.t, c.R, c.cov, R_ic, rates)
+        sd = offsets["imu"]["std_s"]
+        out["cameras"][cam] = {
+            "clock_offset_s": a.offset_s - o_imu, "std_s": float(np.hypot(a.std_s, sd)) if sd is not None else None,
+            "relative_to_imu_s": a.offset_s, "relative_std_s": a.std_s,
+            "method": "gyro attitude" if a is not rates else "rates (the attitude refinement found no minimum)",
+            "n_poses": a.n if a is not rates else None,
+            "rates": {"relative_to_imu_s": e["relative_to_imu_s"], "relative_std_s": e["relative_std_s"],
+                      "n_rates": e["n_rates"], "rms_rad_s": e["rms_rad_s"]}}
+    return out
+
+
+def clock_offsets(inputs: TrackInputs) -> dict:
+    """Every clock offset: the rates' and storage marker's estimates, then each
+    camera refined against the gyro's attitude."""
+    return refine_offsets(inputs, estimate_offsets(inputs))
+
+
 def measurements(cameras: dict[str, CameraPoses], offsets: dict) -> PoseMeasurements:
     """Every timed camera's poses on the session clock, in time order."""
     parts = []
@@ -277,7 +341,7 @@ def run_track(session_path: str | Path, method: str = "smoother", progress: Prog
         raise InputError(f"--method: '{method}' is not one of {', '.join(METHODS)}")
     progress("track", 0, 3)
     inputs = load_track_inputs(session_path, max_imu_gap_s)
-    offsets = estimate_offsets(inputs)
+    offsets = clock_offsets(inputs)
     progress("track", 1, 3)
     res = track_with(inputs, offsets, method)
     progress("track", 2, 3)
@@ -381,8 +445,13 @@ def run_fuse(imu_path: str | Path, poses_path: str | Path, out_path: str | Path,
         if len(ta) < MIN_RATE_FRAMES:
             raise InputError(f"{poses_path}: only {len(ta)} pose pairs {RATE_WINDOW_S:g} s apart; {MIN_RATE_FRAMES} are "
                              "needed to estimate the time offset (give --time-offset instead)")
-        e = estimate_time_offset(imu.t - offset, imu.gyro, ta, tb, w @ T_imu_body[:3, :3].T, span_s=offset_search_s)
-        offset, std = offset + e.offset_s, e.std_s
+        R_ib = T_imu_body[:3, :3]
+        e = estimate_time_offset(imu.t - offset, imu.gyro, ta, tb, w @ R_ib.T, span_s=offset_search_s)
+        e = OffsetEstimate(offset + e.offset_s, e.std_s, e.n, e.rms_rad_s)
+        meas = PoseMeasurements(t, xyz, R, cov, np.zeros(len(t), int))
+        bias = smoothed_gyro_bias(ImuSamples(imu.t - e.offset_s, imu.gyro, imu.accel), meas, T_imu_body, noise)
+        e = refine_offset(imu, bias, t, R, cov, R_ib, e)
+        offset, std = e.offset_s, e.std_s
     progress("fuse", 1, 3)
     meas = PoseMeasurements(t, xyz, R, cov, np.zeros(len(t), int))
     on_poses = ImuSamples(imu.t - offset, imu.gyro, imu.accel)
