@@ -479,6 +479,44 @@ def calibrate_camera(
 
 
 @app.command()
+def export(
+    sessions: list[Path] = typer.Argument(..., help="Session folders (each segmented and tracked)."),
+    output: Path = typer.Option(..., "--output", "-o", help="umi: the replay buffer, e.g. dataset.zarr.zip; lerobot: a folder."),
+    format: str = typer.Option("umi", "--format", help="umi (UMI's zarr replay buffer) or lerobot (LeRobotDataset v3.0)."),
+    max_pos_std: float = typer.Option(0.01, help="Drop a task whose fused position std exceeds this anywhere (m)."),
+    max_gap: float = typer.Option(2.0, help="Drop a task that goes longer than this without a marker pose (s)."),
+    max_lost: int = typer.Option(10, help="Drop a task with more frames outside the marker poses' span (UMI: 10)."),
+    min_frames: int = typer.Option(24, help="Drop a task shorter than this (frames; UMI's min_episode_length)."),
+    out_res: str = typer.Option("224,224", help="Image width,height."),
+    compression_level: int = typer.Option(99, help="JPEG XL level of the umi images (UMI: 99, lossy)."),
+    mirror: str = typer.Option("keep", help="keep, mask (UMI's --no_mirror) or swap (UMI's --mirror_swap) the gripper's mirrors."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Each complete task of the sessions as one training episode."""
+    from .export import ExportOptions, run_export
+
+    try:
+        w, h = (int(v) for v in out_res.split(","))
+        if w <= 0 or h <= 0:
+            raise ValueError
+    except ValueError:
+        _fail(AgrumiError(f"--out-res: expected two positive integers 'width,height', got '{out_res}'"))
+    opts = ExportOptions(max_pos_std_m=max_pos_std, max_since_update_s=max_gap, max_lost_frames=max_lost,
+                         min_episode_frames=min_frames, out_res=(w, h), compression_level=compression_level, mirror=mirror)
+    r = _run(quiet, run_export, sessions, output, format, opts)
+    if quiet:
+        return
+    for u in r.usage:
+        out.print(f"{u.name}: {u.episodes} episodes, {u.used_s:.1f} of {u.available_s:.1f} s used")
+        for k, why in u.dropped:
+            out.print(f"  [yellow]task {k} dropped: {why}[/]")
+    out.print(f"{int(r.used_ratio * 100)}% of raw data are used.")
+    rate = r.frames / r.seconds_images if r.seconds_images > 0 else 0.0
+    out.print(f"Wrote {r.path}: {r.episodes} episodes, {r.frames} steps ({rate:.0f} images/s)"
+              + "".join(f"; UMI plan {p}" for p in r.plans))
+
+
+@app.command()
 def demo(
     out_dir: Path = typer.Argument(Path("agrumi-demo"), help="Folder for the demo session."),
     preset: str = typer.Option("paper", help="Simulator preset."),

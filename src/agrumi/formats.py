@@ -11,10 +11,11 @@ import contextlib
 import datetime as _dt
 import json
 import os
+import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 import yaml
@@ -705,3 +706,400 @@ def read_marker_poses(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
         d["cov"] = a[:, 12:].reshape(-1, 6, 6)
         res[cam] = d
     return res
+
+
+# -- UMI's replay buffer (dataset.zarr.zip) and dataset_plan.pkl -----------------------------
+#: the keyword arguments UMI's own JPEG XL codec class takes
+#: (diffusion_policy/codecs/imagecodecs_numcodecs.py). UMI registers it under
+#: imagecodecs' id, so a stored config with a key it lacks (newer imagecodecs
+#: add "bitspersample" and "squeeze") would stop UMI from opening the array.
+UMI_JPEGXL_KEYS = ("level", "effort", "distance", "lossless", "decodingspeed", "photometric", "planar",
+                   "usecontainer", "index", "keeporientation", "numthreads")
+
+
+def umi_jpegxl(level: int = 99):
+    """imagecodecs' JPEG XL numcodecs codec as UMI's step 07 configures it:
+    lossy (UMI's class turns lossless=None into False; imagecodecs' into True),
+    one thread, and a stored config that UMI's class accepts."""
+    from imagecodecs.numcodecs import Jpegxl
+
+    class UmiJpegxl(Jpegxl):
+        def get_config(self) -> dict:
+            c = super().get_config()
+            return {"id": c["id"], **{k: c.get(k) for k in UMI_JPEGXL_KEYS}}
+
+    return UmiJpegxl(level=level, lossless=False, numthreads=1)
+
+
+class UmiReplayBufferWriter:
+    """UMI's replay buffer as ``07_generate_replay_buffer.py`` saves it: zarr v2
+    in a zip store, ``meta/episode_ends`` (int64, cumulative), the low-dimensional
+    ``data/*`` arrays uncompressed and chunked by the first episode's length
+    (what UMI's ``get_optimal_chunks`` gives for them), and the images one
+    JPEG XL chunk per frame. The low-dimensional data is written whole at
+    the start; images stream in with ``write_image``. The zip appears under
+    its name only when ``close`` succeeds."""
+
+    def __init__(self, path: str | Path, episode_lengths: list[int], lowdim: dict[str, np.ndarray],
+                 image_shape: tuple[int, int, int] | None, level: int = 99, camera: str = "camera0_rgb"):
+        import zarr
+
+        self._atomic = atomic_path(path)
+        tmp = self._atomic.__enter__()
+        try:
+            tmp.unlink()  # the zip store makes the file itself
+            self._store = zarr.storage.ZipStore(tmp, mode="w")
+            root = zarr.open_group(self._store, mode="w", zarr_format=2)
+            ends = np.cumsum(np.asarray(episode_lengths, np.int64))
+            meta, data = root.create_group("meta"), root.create_group("data")
+            meta.create_array("episode_ends", data=ends, chunks=(max(len(ends), 1),), compressors=None)
+            first = int(episode_lengths[0]) if episode_lengths else 1
+            for name, arr in lowdim.items():
+                data.create_array(name, data=arr, chunks=(first,) + arr.shape[1:], compressors=None)
+            self.n = int(ends[-1]) if len(ends) else 0
+            self._images, self._buf, self._buf_start = None, [], 0
+            if image_shape is not None:
+                self._images = data.create_array(camera, shape=(self.n,) + tuple(image_shape), chunks=(1,) + tuple(image_shape),
+                                                 dtype=np.uint8, compressors=umi_jpegxl(level), fill_value=0)
+        except BaseException:
+            self.abort()
+            raise
+
+    #: images written at once: zarr encodes a slice's chunks concurrently (1.8x here)
+    BATCH = 16
+
+    def write_image(self, i: int, img: np.ndarray) -> None:
+        if self._buf and i != self._buf_start + len(self._buf):
+            self._flush()
+        if not self._buf:
+            self._buf_start = i
+        self._buf.append(img)
+        if len(self._buf) >= self.BATCH:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._buf:
+            self._images[self._buf_start:self._buf_start + len(self._buf)] = np.stack(self._buf)
+            self._buf = []
+
+    def close(self) -> None:
+        self._flush()
+        self._store.close()
+        self._atomic.__exit__(None, None, None)
+
+    def abort(self) -> None:
+        try:
+            if getattr(self, "_store", None) is not None:
+                self._store.close()
+        finally:
+            self._atomic.__exit__(RuntimeError, RuntimeError("aborted"), None)
+
+
+def write_umi_dataset_plan(path: str | Path, plan: list[dict]) -> None:
+    """UMI's ``dataset_plan.pkl`` (``06_generate_dataset_plan.py``): one dict per
+    episode, ``{"episode_timestamps": (T,), "grippers": [{"tcp_pose": (T,6),
+    "gripper_width": (T,), "demo_start_pose": (6,), "demo_end_pose": (6,)}],
+    "cameras": [{"video_path": str, "video_start_end": (start, end)}]}``."""
+    import pickle
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        pickle.dump(plan, fh)
+
+
+# -- LeRobotDataset v3.0 ------------------------------------------------------------------
+# A LeRobotDataset in the v3.0 layout, written with pyarrow and PyAV.
+#
+# The ``lerobot`` package is not a dependency: it brings PyTorch, torchcodec and
+# Hugging Face's hub client (several GB here) to write a few parquet files and
+# one video. The layout follows lerobot 0.6 (``src/lerobot/datasets/``,
+# codebase v3.0), read from its source:
+#
+# - ``meta/info.json``: the features (``timestamp``, ``frame_index``,
+#   ``episode_index``, ``index``, ``task_index`` are float32 / int64 of shape
+#   (1,)), ``fps`` an integer, ``splits``, the path templates;
+# - ``meta/tasks.parquet``: the task string as the pandas index ``task``, and
+#   ``task_index``;
+# - ``meta/episodes/chunk-000/file-000.parquet``: one row per episode with its
+#   data and video locations and ``stats/<feature>/<stat>``; agrumi's provenance
+#   (source video, frame range, triggers, tracking quality) in ``agrumi/*``
+#   columns, which lerobot keeps;
+# - ``meta/stats.json``: min, max, mean, std, count and quantiles per feature,
+#   images per channel in [0, 1] with shape (3, 1, 1);
+# - ``data/chunk-000/file-000.parquet``: one row per frame, vectors as
+#   fixed-size lists, one row group per episode; no image column (videos);
+# - ``videos/observation.images.gripper/chunk-000/file-000.mp4``: every episode
+#   in one AV1 stream (lerobot's default codec, g=2, crf 30), episode e from
+#   ``from_timestamp`` to ``to_timestamp``.
+LEROBOT_CODEBASE_VERSION = "v3.0"
+LEROBOT_IMAGE_KEY = "observation.images.gripper"
+LEROBOT_STATE_NAMES = ["x", "y", "z", "rx", "ry", "rz", "gripper_width"]
+LEROBOT_QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+LEROBOT_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+LEROBOT_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+#: lerobot's default encoder settings for RGB video
+LEROBOT_VIDEO_CODEC, LEROBOT_VIDEO_G, LEROBOT_VIDEO_CRF, LEROBOT_VIDEO_PRESET = "libsvtav1", 2, 30, 12
+
+
+def check_lerobot_target(out: Path) -> None:
+    """A folder that exists must be a LeRobot dataset (it is replaced) or empty."""
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "meta" / "info.json").is_file())):
+        raise FormatError(f"{out}: exists and is not a LeRobot dataset; choose a new or empty folder")
+
+
+def lerobot_states(episodes) -> list[np.ndarray]:
+    """observation.state per episode: TCP position, axis-angle, gripper width (float32)."""
+    return [np.column_stack([e.tcp_pos, e.tcp_rotvec, e.width]).astype(np.float32) for e in episodes]
+
+
+def lerobot_actions(state: np.ndarray) -> np.ndarray:
+    """The next state; the last step holds its own (there is no next)."""
+    return np.concatenate([state[1:], state[-1:]])
+
+
+def lerobot_feature_stats(x: np.ndarray) -> dict:
+    """lerobot's stats of (N, D) values: per dimension, count as [N]."""
+    x = np.asarray(x, np.float64).reshape(len(x), -1)
+    out = {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
+    for q in LEROBOT_QUANTILES:
+        out[f"q{int(round(q * 100)):02d}"] = np.quantile(x, q, axis=0)
+    return out
+
+
+class LerobotImageStats:
+    """Per-channel image statistics in [0, 1], accumulated frame by frame;
+    quantiles from every 8th pixel of every frame."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.s = np.zeros(3)
+        self.s2 = np.zeros(3)
+        self.lo = np.full(3, np.inf)
+        self.hi = np.full(3, -np.inf)
+        self.samples: list[np.ndarray] = []
+        self.frames = 0
+
+    def add(self, img: np.ndarray) -> None:
+        x = img.reshape(-1, 3).astype(np.float64) / 255.0
+        self.n += len(x)
+        self.s += x.sum(0)
+        self.s2 += (x * x).sum(0)
+        self.lo = np.minimum(self.lo, x.min(0))
+        self.hi = np.maximum(self.hi, x.max(0))
+        self.samples.append(x[::8])
+        self.frames += 1
+
+    def result(self) -> dict:
+        mean = self.s / self.n
+        std = np.sqrt(np.maximum(self.s2 / self.n - mean ** 2, 0))
+        smp = np.concatenate(self.samples)
+        out = {"min": self.lo, "max": self.hi, "mean": mean, "std": std}
+        out = {k: v.reshape(3, 1, 1) for k, v in out.items()}
+        out["count"] = np.array([self.frames])
+        for q in LEROBOT_QUANTILES:
+            out[f"q{int(round(q * 100)):02d}"] = np.quantile(smp, q, axis=0).reshape(3, 1, 1)
+        return out
+
+
+def _tolist(d: dict) -> dict:
+    return {k: v.tolist() for k, v in d.items()}
+
+
+def _pandas_index_metadata(n_rows: int) -> bytes:
+    """The pandas metadata that makes ``pd.read_parquet`` put ``task`` in the
+    index, as lerobot's ``to_parquet`` of its tasks frame does (lerobot reads a
+    task's string as the row's index name); without pandas as a dependency."""
+    meta = {"index_columns": ["task"], "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
+                                                           "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+            "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+                         "metadata": None},
+                        {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
+                         "metadata": None}],
+            "creator": {"library": "pyarrow", "version": "agrumi"}, "pandas_version": "2.2.0"}
+    return json.dumps(meta).encode()
+
+
+def _hf_features(features: dict) -> bytes:
+    """Hugging Face ``datasets``' schema metadata for the data parquet's columns."""
+    f = {}
+    for k, v in features.items():
+        if v["dtype"] == "video":
+            continue
+        value = {"dtype": v["dtype"], "_type": "Value"}
+        f[k] = value if v["shape"] == [1] else {"feature": value, "length": v["shape"][0], "_type": "Sequence"}
+    return json.dumps({"info": {"features": f}}).encode()
+
+
+class _Video:
+    """One AV1 (or H.264, when PyAV lacks SVT-AV1) stream at an integer rate, pts = frame number."""
+
+    def __init__(self, path: Path, width: int, height: int, fps: int) -> None:
+        import av
+
+        os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration to stderr otherwise
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.c = av.open(str(path), mode="w", format="mp4", options={"movflags": "faststart"})
+        codec = LEROBOT_VIDEO_CODEC if LEROBOT_VIDEO_CODEC in av.codecs_available else "libx264"
+        self.s = self.c.add_stream(codec, rate=fps)
+        self.s.width, self.s.height, self.s.pix_fmt = width, height, "yuv420p"
+        self.s.codec_context.gop_size = LEROBOT_VIDEO_G
+        self.s.options = {"crf": str(LEROBOT_VIDEO_CRF), "preset": str(LEROBOT_VIDEO_PRESET)} if codec == LEROBOT_VIDEO_CODEC else {"crf": "18"}
+        self.codec = "av1" if codec == LEROBOT_VIDEO_CODEC else "h264"
+        self.n = 0
+
+    def write(self, img: np.ndarray) -> None:
+        import av
+
+        fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+        fr.pts = self.n
+        for p in self.s.encode(fr):
+            self.c.mux(p)
+        self.n += 1
+
+    def close(self) -> None:
+        for p in self.s.encode():
+            self.c.mux(p)
+        self.c.close()
+
+
+def write_lerobot(out: str | Path, episodes: list, frames: Iterable[tuple[int, np.ndarray]], options) -> None:
+    """The dataset in ``out``, built in a folder beside it and renamed into place."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    out = Path(out)
+    check_lerobot_target(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        fps = int(round(1.0 / float(np.median(np.diff(episodes[0].t)))))
+        tasks = sorted({e.session.config.task for e in episodes})
+        task_of = {t: i for i, t in enumerate(tasks)}
+        w, h = options.out_res
+        st = lerobot_states(episodes)
+        lengths = [e.length for e in episodes]
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(int)
+        features = {
+            "observation.state": {"dtype": "float32", "shape": [7], "names": LEROBOT_STATE_NAMES},
+            "action": {"dtype": "float32", "shape": [7], "names": LEROBOT_STATE_NAMES},
+            LEROBOT_IMAGE_KEY: {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"], "info": {}},
+            "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+            "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+            "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+            "index": {"dtype": "int64", "shape": [1], "names": None},
+            "task_index": {"dtype": "int64", "shape": [1], "names": None},
+        }
+        # the data: one row group per episode, as lerobot writes it
+        cols = {}
+        data_path = tmp / LEROBOT_DATA_PATH.format(chunk_index=0, file_index=0)
+        data_path.parent.mkdir(parents=True)
+        schema = pa.schema([("observation.state", pa.list_(pa.float32(), 7)), ("action", pa.list_(pa.float32(), 7)),
+                            ("timestamp", pa.float32()), ("frame_index", pa.int64()), ("episode_index", pa.int64()),
+                            ("index", pa.int64()), ("task_index", pa.int64())], metadata={"huggingface": _hf_features(features)})
+        per_ep = []
+        with pq.ParquetWriter(data_path, schema) as pw:
+            for k, (e, s) in enumerate(zip(episodes, st)):
+                T = len(s)
+                a = lerobot_actions(s)
+                c = {"observation.state": s, "action": a, "timestamp": (np.arange(T) / fps).astype(np.float32),
+                     "frame_index": np.arange(T, dtype=np.int64), "episode_index": np.full(T, k, np.int64),
+                     "index": starts[k] + np.arange(T, dtype=np.int64), "task_index": np.full(T, task_of[e.session.config.task], np.int64)}
+                arrays = [pa.FixedSizeListArray.from_arrays(pa.array(c[n].reshape(-1)), 7) if n in ("observation.state", "action")
+                          else pa.array(c[n]) for n in schema.names]
+                pw.write_table(pa.Table.from_arrays(arrays, schema=schema))
+                per_ep.append({n: lerobot_feature_stats(v) for n, v in c.items()})
+                for n, v in c.items():
+                    cols.setdefault(n, []).append(v)
+        # the video, streamed; image stats per episode
+        video = _Video(tmp / LEROBOT_VIDEO_PATH.format(video_key=LEROBOT_IMAGE_KEY, chunk_index=0, file_index=0), w, h, fps)
+        ends = np.cumsum(lengths)
+        img_stats = [LerobotImageStats() for _ in episodes]
+        all_img = LerobotImageStats()
+        try:
+            for i, img in _in_order(frames):
+                k = int(np.searchsorted(ends, i, side="right"))
+                video.write(img)
+                img_stats[k].add(img)
+                all_img.add(img)
+        finally:
+            video.close()
+        if video.n != int(ends[-1]):
+            raise FormatError(f"{out}: the video gave {video.n} frames for {int(ends[-1])} steps")
+        features[LEROBOT_IMAGE_KEY]["info"] = {"video.height": h, "video.width": w, "video.codec": video.codec,
+                                       "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": fps,
+                                       "video.channels": 3, "has_audio": False, "video.g": LEROBOT_VIDEO_G,
+                                       "video.crf": LEROBOT_VIDEO_CRF, "video.preset": LEROBOT_VIDEO_PRESET}
+        # episodes, with their stats and agrumi's provenance
+        ep_cols: dict[str, list] = {"episode_index": [], "tasks": [], "length": [], "data/chunk_index": [],
+                                    "data/file_index": [], "dataset_from_index": [], "dataset_to_index": [],
+                                    f"videos/{LEROBOT_IMAGE_KEY}/chunk_index": [], f"videos/{LEROBOT_IMAGE_KEY}/file_index": [],
+                                    f"videos/{LEROBOT_IMAGE_KEY}/from_timestamp": [], f"videos/{LEROBOT_IMAGE_KEY}/to_timestamp": []}
+        stat_cols: dict[str, list] = {}
+        prov: dict[str, list] = {}
+        for k, e in enumerate(episodes):
+            for key, v in (("episode_index", k), ("tasks", [e.session.config.task]), ("length", e.length),
+                           ("data/chunk_index", 0), ("data/file_index", 0), ("dataset_from_index", int(starts[k])),
+                           ("dataset_to_index", int(starts[k] + e.length)), (f"videos/{LEROBOT_IMAGE_KEY}/chunk_index", 0),
+                           (f"videos/{LEROBOT_IMAGE_KEY}/file_index", 0), (f"videos/{LEROBOT_IMAGE_KEY}/from_timestamp", starts[k] / fps),
+                           (f"videos/{LEROBOT_IMAGE_KEY}/to_timestamp", (starts[k] + e.length) / fps)):
+                ep_cols[key].append(v)
+            stats_k = {**per_ep[k], LEROBOT_IMAGE_KEY: img_stats[k].result()}
+            for feat, sd in stats_k.items():
+                for stat, v in sd.items():
+                    stat_cols.setdefault(f"stats/{feat}/{stat}", []).append(np.asarray(v).tolist())
+            for key, v in lerobot_provenance(e).items():
+                prov.setdefault(f"agrumi/{key}", []).append(v)
+        ep_cols.update(stat_cols)
+        ep_cols["meta/episodes/chunk_index"] = [0] * len(episodes)
+        ep_cols["meta/episodes/file_index"] = [0] * len(episodes)
+        ep_cols.update(prov)
+        ep_path = tmp / "meta/episodes/chunk-000/file-000.parquet"
+        ep_path.parent.mkdir(parents=True)
+        pq.write_table(pa.Table.from_pydict(ep_cols), ep_path)
+        tasks_table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())})
+        pq.write_table(tasks_table.replace_schema_metadata({"pandas": _pandas_index_metadata(len(tasks))}), tmp / "meta/tasks.parquet")
+        stats = {n: _tolist(lerobot_feature_stats(np.concatenate(v))) for n, v in cols.items()}
+        stats[LEROBOT_IMAGE_KEY] = _tolist(all_img.result())
+        (tmp / "meta/stats.json").write_text(json.dumps(stats, indent=2) + "\n")
+        info = {"codebase_version": LEROBOT_CODEBASE_VERSION, "robot_type": "umi_gripper", "total_episodes": len(episodes),
+                "total_frames": int(ends[-1]), "total_tasks": len(tasks), "chunks_size": 1000, "data_files_size_in_mb": 100,
+                "video_files_size_in_mb": 200, "fps": fps, "splits": {"train": f"0:{len(episodes)}"},
+                "data_path": LEROBOT_DATA_PATH, "video_path": LEROBOT_VIDEO_PATH, "features": features}
+        (tmp / "meta/info.json").write_text(json.dumps(info, indent=4) + "\n")
+        _replace_dir(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def lerobot_provenance(e) -> dict:
+    """Where an episode came from: the session, its video and frame range, the
+    segmentation's triggers and the tracking quality."""
+    s, t = e.session, e.task
+    seg = {k: t.get(k) for k in ("grasp_frame", "release_frame", "grasp_time", "release_time", "end_inferred")}
+    return {"session": str(s.root), "source_video": str(s.path(s.config.onboard.video)), "task_in_session": int(t["index"]),
+            "frame_start": e.start, "frame_end": e.stop, "triggers": json.dumps(seg),
+            "segment_quality": json.dumps(t.get("quality", {})), "tracking_quality": json.dumps(e.quality)}
+
+
+def _in_order(frames: Iterable[tuple[int, np.ndarray]]) -> Iterator[tuple[int, np.ndarray]]:
+    expect = 0
+    for i, img in frames:
+        if i != expect:
+            raise FormatError(f"export: frame {i} came where {expect} was expected")
+        expect += 1
+        yield i, img
+
+
+def _replace_dir(new: Path, target: Path) -> None:
+    """``new`` renamed onto ``target``; an old dataset there is moved aside first
+    and deleted only after the rename."""
+    old = None
+    if target.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=target.parent))
+        old.rmdir()
+        target.rename(old)
+    new.rename(target)
+    target.chmod(0o777 & ~_umask())  # mkdtemp made it private
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
