@@ -97,6 +97,7 @@ class SessionUsage:
 
     name: str
     available_s: float
+    fps: float
     used_s: float = 0.0
     episodes: int = 0
     dropped: list[tuple[int, str]] = field(default_factory=list)  # (task index, reason)
@@ -146,7 +147,7 @@ def session_episodes(session: Session, options: ExportOptions) -> tuple[list[Epi
                          f"(check 'agrumi segment {session.root}' and its segments.png)")
     width = _fill_gaps(signals["width_m"])
     rotvec = Rotation.from_quat(q).as_rotvec()
-    usage = SessionUsage(session.config.name, n / fps)
+    usage = SessionUsage(session.config.name, n / fps, fps)
     episodes = []
     for task in tasks:
         k, a, b = int(task["index"]), int(task["start_frame"]), min(int(task["end_frame"]), n)
@@ -373,6 +374,10 @@ def run_export(session_paths: list[str | Path], out: str | Path, fmt: str = "umi
         e, u = session_episodes(s, options)
         episodes += e
         usage.append(u)
+    if len({round(u.fps, 3) for u in usage}) > 1:
+        # one dataset has one rate (UMI's step 06 stops on this too)
+        raise InputError("export: the sessions' on-board videos have different frame rates ("
+                         + ", ".join(f"{s.root}: {u.fps:g}" for s, u in zip(sessions, usage)) + "); export them separately")
     if not episodes:
         why = "; ".join(f"{u.name} task {k}: {r}" for u in usage for k, r in u.dropped)
         raise InputError(f"{out}: no task is usable as an episode ({why})")

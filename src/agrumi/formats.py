@@ -13,6 +13,7 @@ import json
 import os
 import shutil
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -758,6 +759,7 @@ class UmiReplayBufferWriter:
                 data.create_array(name, data=arr, chunks=(first,) + arr.shape[1:], compressors=None)
             self.n = int(ends[-1]) if len(ends) else 0
             self._images, self._buf, self._buf_start = None, [], 0
+            self._pool, self._pending = ThreadPoolExecutor(max_workers=1), None
             if image_shape is not None:
                 self._images = data.create_array(camera, shape=(self.n,) + tuple(image_shape), chunks=(1,) + tuple(image_shape),
                                                  dtype=np.uint8, compressors=umi_jpegxl(level), fill_value=0)
@@ -778,17 +780,28 @@ class UmiReplayBufferWriter:
             self._flush()
 
     def _flush(self) -> None:
+        """The buffered images written in the background, so that decoding the
+        next ones overlaps their encoding; one batch in flight at most, so the
+        memory stays two batches."""
         if self._buf:
-            self._images[self._buf_start:self._buf_start + len(self._buf)] = np.stack(self._buf)
+            if self._pending is not None:
+                self._pending.result()
+            a, batch = self._buf_start, np.stack(self._buf)
+            self._pending = self._pool.submit(self._images.__setitem__, slice(a, a + len(batch)), batch)
             self._buf = []
 
     def close(self) -> None:
         self._flush()
+        if self._pending is not None:
+            self._pending.result()
+        self._pool.shutdown()
         self._store.close()
         self._atomic.__exit__(None, None, None)
 
     def abort(self) -> None:
         try:
+            if getattr(self, "_pool", None) is not None:
+                self._pool.shutdown(cancel_futures=True)
             if getattr(self, "_store", None) is not None:
                 self._store.close()
         finally:
@@ -866,37 +879,32 @@ def lerobot_feature_stats(x: np.ndarray) -> dict:
 
 
 class LerobotImageStats:
-    """Per-channel image statistics in [0, 1], accumulated frame by frame;
-    quantiles from every 8th pixel of every frame."""
+    """Per-channel image statistics in [0, 1], accumulated frame by frame; the
+    quantiles from per-channel histograms of the 8-bit values (exact, and
+    nothing held but 3 x 256 counts)."""
 
     def __init__(self) -> None:
-        self.n = 0
-        self.s = np.zeros(3)
-        self.s2 = np.zeros(3)
-        self.lo = np.full(3, np.inf)
-        self.hi = np.full(3, -np.inf)
-        self.samples: list[np.ndarray] = []
+        self.hist = np.zeros((3, 256), np.int64)
         self.frames = 0
 
     def add(self, img: np.ndarray) -> None:
-        x = img.reshape(-1, 3).astype(np.float64) / 255.0
-        self.n += len(x)
-        self.s += x.sum(0)
-        self.s2 += (x * x).sum(0)
-        self.lo = np.minimum(self.lo, x.min(0))
-        self.hi = np.maximum(self.hi, x.max(0))
-        self.samples.append(x[::8])
+        for c in range(3):
+            self.hist[c] += np.bincount(img[..., c].ravel(), minlength=256)
         self.frames += 1
 
     def result(self) -> dict:
-        mean = self.s / self.n
-        std = np.sqrt(np.maximum(self.s2 / self.n - mean ** 2, 0))
-        smp = np.concatenate(self.samples)
-        out = {"min": self.lo, "max": self.hi, "mean": mean, "std": std}
-        out = {k: v.reshape(3, 1, 1) for k, v in out.items()}
+        v = np.arange(256) / 255.0
+        n = self.hist.sum(axis=1)
+        mean = self.hist @ v / n
+        std = np.sqrt(np.maximum(self.hist @ (v * v) / n - mean ** 2, 0))
+        seen = self.hist > 0
+        lo = np.array([v[np.argmax(r)] for r in seen])
+        hi = np.array([v[255 - np.argmax(r[::-1])] for r in seen])
+        out = {k: x.reshape(3, 1, 1) for k, x in (("min", lo), ("max", hi), ("mean", mean), ("std", std))}
         out["count"] = np.array([self.frames])
+        cdf = np.cumsum(self.hist, axis=1) / n[:, None]
         for q in LEROBOT_QUANTILES:
-            out[f"q{int(round(q * 100)):02d}"] = np.quantile(smp, q, axis=0).reshape(3, 1, 1)
+            out[f"q{int(round(q * 100)):02d}"] = np.array([v[np.searchsorted(r, q)] for r in cdf]).reshape(3, 1, 1)
         return out
 
 
