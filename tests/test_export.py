@@ -202,6 +202,13 @@ def test_export_names_the_missing_stage(quick_session, tmp_path):
 
     s = tmp_path / "s"
     shutil.copytree(quick_session, s, ignore=shutil.ignore_patterns("umi", "figures", "*.png"))
+    # an incomplete task is dropped, and the report says so
+    seg = formats.read_json(s / "output/segments.json")
+    seg["tasks"][0]["complete"] = False
+    formats.write_json(s / "output/segments.json", seg)
+    r = run_export([s], tmp_path / "c.zarr.zip", options=ExportOptions(out_res=(32, 32)))
+    assert r.episodes == len(seg["tasks"]) - 1 and r.usage[0].dropped[0][0] == 0
+    assert "incomplete" in r.usage[0].dropped[0][1] and 0 < r.used_ratio < 1
     (s / "output/tcp_trajectory.tum").unlink()
     with pytest.raises(AgrumiError, match="agrumi track"):
         run_export([s], tmp_path / "a.zarr.zip")
