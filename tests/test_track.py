@@ -240,3 +240,35 @@ def test_marker_baseline_keeps_the_better_of_two_poses_at_one_instant():
     P, _, near = interpolate_markers(meas, np.array([0.5, 1.0, 1.5]))
     np.testing.assert_allclose(P[:, 0], [0.5, 1.0, 1.5])
     np.testing.assert_allclose(near, [0.5, 0.0, 0.5])
+
+
+def test_refine_rig_undoes_a_moved_camera(quick_session):
+    """cam1's world pose knocked by 1 deg and 14 mm (a rig with a poor
+    calibration): refine_extrinsics, against the IMU and cam0's fused
+    trajectory, takes most of it back where the gripper works, and the
+    smoother's error falls back near the unknocked one."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    from agrumi.track import apply_extrinsics, refine_extrinsics
+
+    s = load_session(quick_session)
+    truth, cams = _truth(quick_session)
+    inputs = load_track_inputs(quick_session)
+    offsets = {"imu": {"time_offset_s": truth["time_offset_s"]}, "cameras": {c: {"clock_offset_s": o} for c, o in cams.items()}}
+    knock = np.eye(4)
+    knock[:3, :3] = Rotation.from_rotvec(np.radians(1.0) * np.array([0.6, 0.0, 0.8])).as_matrix()
+    knock[:3, 3] = [0.01, 0.0, 0.01]
+    knocked = replace(inputs, cameras=apply_extrinsics(inputs.cameras, {"cam1": {"T_correction": knock}}))
+    corr = refine_extrinsics(knocked, offsets)
+    assert set(corr) == {"cam1"}  # cam0 holds the world
+    left = corr["cam1"]["T_correction"] @ knock  # identity if undone exactly
+    centre = inputs.cameras["cam1"].p.mean(axis=0)  # where the gripper works
+    moved = np.linalg.norm(left[:3, :3] @ centre + left[:3, 3] - centre)
+    knocked_by = np.linalg.norm(knock[:3, :3] @ centre + knock[:3, 3] - centre)
+    assert knocked_by > 0.012 and moved < knocked_by / 4, (moved, knocked_by)
+    assert corr["cam1"]["rms_after_m"] < corr["cam1"]["rms_before_m"]
+    e = {name: track_errors(s, track_with(x, offsets, "smoother"))[0] for name, x in
+         (("true", inputs), ("knocked", knocked), ("refined", replace(knocked, cameras=apply_extrinsics(knocked.cameras, corr))))}
+    assert e["refined"] < e["knocked"] / 3 and e["refined"] < 1.3 * e["true"], e

@@ -193,12 +193,13 @@ def track(
     session: Path = typer.Argument(..., help="Session folder (or its session.yaml)."),
     method: str = typer.Option("smoother", help="smoother (ESKF + RTS, the default), eskf (forward only), rl (robot_localization's EKF, the paper's method) or markers (interpolated marker poses)."),
     max_imu_gap: float = typer.Option(0.1, help="Longest IMU gap (s) accepted; a longer one is an error."),
+    refine_rig: bool = typer.Option(False, "--refine-rig", help="Re-pose each camera but the first against the IMU and the other cameras' fused trajectory (helps a rig without calibrate-rig --refine); writes output/rig_refined.json."),
     quiet: bool = QuietOpt,
 ) -> None:
     """The on-board camera's trajectory from the IMU and the marker poses (output/trajectory.tum and more)."""
     from .track import run_track
 
-    r = _run(quiet, run_track, session, method=method, max_imu_gap_s=max_imu_gap)
+    r = _run(quiet, run_track, session, method=method, max_imu_gap_s=max_imu_gap, refine_rig=refine_rig)
     if quiet:
         return
     o = r.offsets
@@ -212,6 +213,9 @@ def track(
         sd = f" +- {c['std_s'] * 1e3:.1f} ms" if c["std_s"] is not None else ""
         out.print(f"{cam} clock offset {c['clock_offset_s']:.4f} s{sd} (to the IMU's clock {c['relative_to_imu_s']:.4f} s "
                   f"+- {c['relative_std_s'] * 1e3:.1f} ms, {c['method']})")
+    for cam, c in (r.rig_corrections or {}).items():
+        out.print(f"{cam} re-posed by {c['shift_m'] * 1e3:.1f} mm, {c['rotation_deg']:.3f} deg: its poses "
+                  f"{c['rms_before_m'] * 1e3:.1f} -> {c['rms_after_m'] * 1e3:.1f} mm RMS from the others' trajectory")
     if r.gravity is not None:
         out.print(f"Gravity in the world frame {np.round(r.gravity, 3).tolist()} m/s^2; pose measurements used {r.accepted}, "
                   f"gated out {r.rejected}")

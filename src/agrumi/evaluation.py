@@ -56,17 +56,20 @@ def nees_bounds(n: int, dof: int = 6, confidence: float = 0.95) -> tuple[float, 
     return float(chi2.ppf(a, dof * n) / n), float(chi2.ppf(1 - a, dof * n) / n)
 
 
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
-    """The similarity (R, t, s) minimising sum |dst - (s R src + t)|^2 over
-    point pairs (N,3) (Umeyama 1991); s = 1 unless ``with_scale`` (SE(3) vs Sim(3))."""
-    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False,
+            weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """The similarity (R, t, s) minimising sum w |dst - (s R src + t)|^2 over
+    point pairs (N,3) (Umeyama 1991); s = 1 unless ``with_scale`` (SE(3) vs
+    Sim(3)); equal weights unless ``weights`` (N,)."""
+    w = np.full(len(src), 1.0 / len(src)) if weights is None else np.asarray(weights, float) / np.sum(weights)
+    mu_s, mu_d = w @ src, w @ dst
     xs, xd = src - mu_s, dst - mu_d
-    U, D, Vt = np.linalg.svd(xd.T @ xs / len(src))
+    U, D, Vt = np.linalg.svd((xd * w[:, None]).T @ xs)
     S = np.eye(3)
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
         S[2, 2] = -1  # a reflection is not a rotation
     R = U @ S @ Vt
-    s = float(np.trace(np.diag(D) @ S) / np.mean(np.sum(xs ** 2, axis=1))) if with_scale else 1.0
+    s = float(np.trace(np.diag(D) @ S) / (w @ np.sum(xs ** 2, axis=1))) if with_scale else 1.0
     return R, mu_d - s * R @ mu_s, s
 
 

@@ -11,6 +11,7 @@ against the gyro, now on the session clock.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -65,6 +66,8 @@ class TrackResult:
     accepted: int = 0
     rejected: int = 0
     outputs: list[Path] = field(default_factory=list)
+    #: with --refine-rig: {camera: {"T_correction", "rms_before_m", "rms_after_m", "n"}}
+    rig_corrections: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -267,6 +270,64 @@ def refine_offsets(inputs: TrackInputs, offsets: dict) -> dict:
     return out
 
 
+def refine_extrinsics(inputs: TrackInputs, offsets: dict) -> dict[str, dict]:
+    """Each external camera's pose in the world re-estimated from the fused
+    trajectory of the others: the IMU makes the rig self-calibrating.
+
+    The world is the frame of the tag under the first timed camera, so that
+    camera stays. For each other camera, the smoother runs on the IMU and the
+    poses of every camera but that one; the camera's own poses of the on-board
+    camera must then land on that trajectory, and the rigid correction that
+    takes them there (a weighted Umeyama fit of the positions, the weights
+    from both covariances, far-out pairs left out) is the camera's new
+    pose. Returns {camera: {"T_correction": 4x4 (world from corrected world),
+    "rotation_deg", "shift_m" (its angle and translation), "rms_before_m",
+    "rms_after_m" (the poses' distance from the trajectory), "n"}};
+    ``apply_extrinsics`` moves the poses."""
+    from .evaluation import umeyama
+
+    timed = [c for c in sorted(inputs.cameras) if offsets["cameras"].get(c, {}).get("clock_offset_s") is not None]
+    imu = inputs.imu
+    on_session = ImuSamples(imu.t - offsets["imu"]["time_offset_s"], imu.gyro, imu.accel)
+    out = {}
+    for cam in timed[1:]:
+        others = {c: inputs.cameras[c] for c in timed if c != cam}
+        meas = measurements(others, offsets)
+        c = inputs.cameras[cam]
+        tq = c.t + offsets["cameras"][cam]["clock_offset_s"]
+        inside = (tq > meas.t[0]) & (tq < meas.t[-1])
+        f = fuse(on_session, meas, tq[inside], inputs.T_imu_cam, inputs.noise, FusionOptions(smooth=True))
+        src, dst = c.p[inside], f.p
+        var = np.trace(c.cov[inside][:, 0:3, 0:3], axis1=1, axis2=2) / 3 + f.pos_std ** 2
+        d0 = np.linalg.norm(dst - src, axis=1)
+        keep = d0 < 5 * np.median(d0)
+        # the positions fix it (they span the workspace); taking the rotation from
+        # the orientations instead did no better (docs/benchmarks.md)
+        R, t, _ = umeyama(src[keep], dst[keep], weights=1 / var[keep])
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, t
+        d1 = np.linalg.norm(dst - (src @ R.T + t), axis=1)
+        out[cam] = {"T_correction": T, "rotation_deg": float(np.degrees(np.linalg.norm(Rotation.from_matrix(R).as_rotvec()))),
+                    # the correction's translation (at the world's origin, the tag under the first camera)
+                    "shift_m": float(np.linalg.norm(t)),
+                    "rms_before_m": float(np.sqrt(np.mean(d0[keep] ** 2))),
+                    "rms_after_m": float(np.sqrt(np.mean(d1[keep] ** 2))), "n": int(keep.sum())}
+    return out
+
+
+def apply_extrinsics(cameras: dict[str, CameraPoses], corrections: dict[str, dict]) -> dict[str, CameraPoses]:
+    """The cameras' poses of the on-board camera with each camera's world pose
+    corrected (left-multiplied; the covariances rotated with them)."""
+    out = dict(cameras)
+    for cam, corr in corrections.items():
+        c, T = cameras[cam], corr["T_correction"]
+        R, t = T[:3, :3], T[:3, 3]
+        J = np.zeros((6, 6))
+        J[:3, :3] = J[3:, 3:] = R
+        out[cam] = CameraPoses(c.t, c.p @ R.T + t, R @ c.R, J @ c.cov @ J.T, c.n_markers)
+    return out
+
+
 def clock_offsets(inputs: TrackInputs) -> dict:
     """Every clock offset: the rates' and storage marker's estimates, then each
     camera refined against the gyro's attitude."""
@@ -335,19 +396,47 @@ def track_with(inputs: TrackInputs, offsets: dict, method: str) -> TrackResult:
 
 
 def run_track(session_path: str | Path, method: str = "smoother", progress: ProgressFn = no_progress,
-              max_imu_gap_s: float = 0.1) -> TrackResult:
-    """Estimate the clock offsets, fuse, write the trajectory files to ``output/``."""
+              max_imu_gap_s: float = 0.1, refine_rig: bool = False) -> TrackResult:
+    """Estimate the clock offsets, fuse, write the trajectory files to ``output/``.
+    With ``refine_rig`` the cameras but the first are re-posed against the
+    others' fused trajectory first (``refine_extrinsics``), and
+    ``output/rig_refined.json`` records them."""
     if method not in METHODS:
         raise InputError(f"--method: '{method}' is not one of {', '.join(METHODS)}")
     progress("track", 0, 3)
     inputs = load_track_inputs(session_path, max_imu_gap_s)
     offsets = clock_offsets(inputs)
+    corrections = None
+    if refine_rig:
+        corrections = refine_extrinsics(inputs, offsets)
+        inputs = dataclasses.replace(inputs, cameras=apply_extrinsics(inputs.cameras, corrections))
     progress("track", 1, 3)
     res = track_with(inputs, offsets, method)
     progress("track", 2, 3)
     res.outputs = write_track_outputs(inputs.session, res)
+    if corrections is not None:
+        res.outputs.append(write_refined_rig(inputs.session, corrections))
+        res.rig_corrections = corrections
     progress("track", 3, 3)
     return res
+
+
+def write_refined_rig(session: Session, corrections: dict[str, dict]) -> Path:
+    """``output/rig_refined.json``: rig.json's layout, each refined camera's pose
+    corrected, with the fit's residuals."""
+    path = session.output / "rig.json"
+    if not path.is_file():
+        raise InputError(f"{path}: not found (run 'agrumi calibrate-rig {session.root}' first)")
+    rig = formats.read_rig_json(path)
+    cams = {}
+    for cam, (T, off) in rig.items():
+        c = corrections.get(cam)
+        res = {} if c is None else {k: v for k, v in c.items() if k != "T_correction"}
+        cams[cam] = (T if c is None else c["T_correction"] @ T, off, res)
+    out = session.output / "rig_refined.json"
+    formats.write_rig_json(out, cams, method="agrumi track --refine-rig: each camera but the first against the "
+                                           "IMU and the other cameras' fused trajectory")
+    return out
 
 
 def write_track_outputs(session: Session, res: TrackResult) -> list[Path]:
