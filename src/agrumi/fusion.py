@@ -190,8 +190,6 @@ class OffsetEstimate:
     std_s: float
     n: int
     rms_rad_s: float
-    #: the gyro's constant bias the rates imply (rad/s), when they were compared with it
-    gyro_bias: np.ndarray | None = None
 
 
 def estimate_time_offset(t_gyro: np.ndarray, gyro: np.ndarray, t_a: np.ndarray, t_b: np.ndarray, rate: np.ndarray,
@@ -251,7 +249,6 @@ def estimate_time_offset(t_gyro: np.ndarray, gyro: np.ndarray, t_a: np.ndarray, 
     den = a - 2 * b + cc
     o = fine[k] + (0.5 * h * (a - cc) / den if den > 0 else 0.0)
     r, m = cost(o, keep)
-    bias = np.median(mean_gyro(o, m) - rate[m], axis=0)
     n = int(m.sum())
     sigma2 = np.sum(r ** 2) / max(3 * n - 4, 1)
     # the residual's derivative in o: (gyro(t_b + o) - gyro(t_a + o)) / span
@@ -259,13 +256,15 @@ def estimate_time_offset(t_gyro: np.ndarray, gyro: np.ndarray, t_a: np.ndarray, 
     gb = np.stack([np.interp(t_b[m] + o, t_gyro, gyro[:, j]) for j in range(3)], axis=1)
     J = (gb - ga) / span[m]
     std = float(np.sqrt(sigma2 / max(np.sum(J ** 2), 1e-12)))
-    return OffsetEstimate(float(o), std, n, float(np.sqrt(sigma2)), bias)
+    return OffsetEstimate(float(o), std, n, float(np.sqrt(sigma2)))
 
 
 def gyro_attitude(t_gyro: np.ndarray, gyro: np.ndarray, bias: np.ndarray):
     """The gyro integrated from its first sample (bias removed): a function of
     times (on the gyro's clock, inside its span) giving (n,3,3) rotations of
-    the gyro frame at those times relative to its first sample."""
+    the gyro frame at those times relative to its first sample. Its ``span``
+    attribute is (first, last) sample time. Integrate once and time every
+    pose source against it."""
     w = gyro - bias
     h = np.diff(t_gyro)
     steps = Rotation.from_rotvec(0.5 * (w[1:] + w[:-1]) * h[:, None]).as_matrix()
@@ -278,11 +277,11 @@ def gyro_attitude(t_gyro: np.ndarray, gyro: np.ndarray, bias: np.ndarray):
         k = np.clip(np.searchsorted(t_gyro, t, side="right") - 1, 0, len(h) - 1)
         part = Rotation.from_rotvec(0.5 * (w[k] + w[k + 1]) * (t - t_gyro[k])[:, None]).as_matrix()
         return R[k] @ part
+    at.span = (float(t_gyro[0]), float(t_gyro[-1]))
     return at
 
 
-def attitude_time_offset(t_gyro: np.ndarray, gyro: np.ndarray, bias: np.ndarray, t_pose: np.ndarray,
-                         R_world_gyro: np.ndarray, rot_var: np.ndarray, guess: float, span_s: float = 0.01,
+def attitude_time_offset(attitude, t_pose: np.ndarray, R_world_gyro: np.ndarray, rot_var: np.ndarray, guess: float, span_s: float = 0.01,
                          step_s: float = 0.001, window_s: float = 2.0) -> OffsetEstimate | None:
     """Refine a pose source's time offset o (gyro time = pose time + o) against
     the gyro's integrated attitude, with every pose rather than rates.
@@ -296,9 +295,10 @@ def attitude_time_offset(t_gyro: np.ndarray, gyro: np.ndarray, bias: np.ndarray,
     rotation variances (``rot_var``, rad^2), poses whose residual is far out
     left out, over ``guess`` +- ``span_s``; a parabola and the curvature give
     the value and its standard deviation. The gyro's clock alone times it, so
-    it does not lean on any other camera. None with fewer than 30 poses."""
-    at = gyro_attitude(t_gyro, gyro, bias)
-    lo, hi = t_gyro[0] + span_s + 0.05, t_gyro[-1] - span_s - 0.05
+    it does not lean on any other camera. ``attitude`` is ``gyro_attitude``'s
+    function. None with fewer than 30 poses."""
+    at = attitude
+    lo, hi = at.span[0] + span_s + 0.05, at.span[1] - span_s - 0.05
     m = (t_pose + guess > lo) & (t_pose + guess < hi)
     win = np.floor((t_pose - t_pose[0]) / window_s).astype(int)
     m &= np.bincount(win, weights=m, minlength=win.max() + 1)[win] >= 3  # a window fits a rotation: 3 poses at least

@@ -33,6 +33,7 @@ from .fusion import (
     check_imu,
     estimate_time_offset,
     fuse,
+    gyro_attitude,
     interpolate_markers,
     storage_clock_offset,
 )
@@ -229,16 +230,16 @@ def smoothed_gyro_bias(imu: ImuSamples, meas: PoseMeasurements, T_imu_body: np.n
     return np.stack([np.interp(imu.t, meas.t, f.bias_gyro[:, j]) for j in range(3)], axis=1)
 
 
-def refine_offset(imu: ImuSamples, bias: np.ndarray, t: np.ndarray, R: np.ndarray, cov: np.ndarray,
-                  R_imu_body: np.ndarray, rates: OffsetEstimate) -> OffsetEstimate:
+def refine_offset(attitude, t: np.ndarray, R: np.ndarray, cov: np.ndarray, R_imu_body: np.ndarray,
+                  rates: OffsetEstimate) -> OffsetEstimate:
     """The rates' offset (IMU time - pose time) refined against the gyro's
     integrated attitude with every pose (``fusion.attitude_time_offset``); the
     rates' estimate stands when the refinement has too few poses or no
     minimum inside its span."""
     span = float(np.clip(3 * rates.std_s, REFINE_SPAN_S, 0.05))
     rot_var = np.trace(cov[:, 3:6, 3:6], axis1=1, axis2=2) / 3
-    a = attitude_time_offset(imu.t, imu.gyro, bias, t, R @ R_imu_body.T, rot_var, rates.offset_s,
-                             span_s=span, window_s=REFINE_WINDOW_S)
+    a = attitude_time_offset(attitude, t, R @ R_imu_body.T, rot_var, rates.offset_s, span_s=span,
+                             window_s=REFINE_WINDOW_S)
     return rates if a is None else a
 
 
@@ -251,6 +252,7 @@ def refine_offsets(inputs: TrackInputs, offsets: dict) -> dict:
     R_ic = inputs.T_imu_cam[:3, :3]
     on_session = ImuSamples(imu.t - o_imu, imu.gyro, imu.accel)
     bias = smoothed_gyro_bias(on_session, measurements(inputs.cameras, offsets), inputs.T_imu_cam, inputs.noise)
+    attitude = gyro_attitude(imu.t, imu.gyro, bias)  # once, for every camera
     out = {"imu": offsets["imu"], "cameras": {}}
     for cam, e in offsets["cameras"].items():
         if e.get("clock_offset_s") is None:
@@ -258,7 +260,7 @@ def refine_offsets(inputs: TrackInputs, offsets: dict) -> dict:
             continue
         c = inputs.cameras[cam]
         rates = OffsetEstimate(e["relative_to_imu_s"], e["relative_std_s"], e["n_rates"], e["rms_rad_s"])
-        a = refine_offset(imu, bias, c.t, c.R, c.cov, R_ic, rates)
+        a = refine_offset(attitude, c.t, c.R, c.cov, R_ic, rates)
         sd = offsets["imu"]["std_s"]
         out["cameras"][cam] = {
             "clock_offset_s": a.offset_s - o_imu, "std_s": float(np.hypot(a.std_s, sd)) if sd is not None else None,
@@ -528,6 +530,7 @@ def run_fuse(imu_path: str | Path, poses_path: str | Path, out_path: str | Path,
     R = Rotation.from_quat(q).as_matrix()
     T_imu_body = np.linalg.inv(T_body_imu) if T_body_imu is not None else np.eye(4)
     offset, std = float(time_offset_s), None
+    meas = PoseMeasurements(t, xyz, R, cov, np.zeros(len(t), int))
     if estimate_offset:
         lag, dt = _rate_lag(t)
         ta, tb, w = body_rates(t, R, 1.5 * dt, lag)
@@ -537,12 +540,10 @@ def run_fuse(imu_path: str | Path, poses_path: str | Path, out_path: str | Path,
         R_ib = T_imu_body[:3, :3]
         e = estimate_time_offset(imu.t - offset, imu.gyro, ta, tb, w @ R_ib.T, span_s=offset_search_s)
         e = OffsetEstimate(offset + e.offset_s, e.std_s, e.n, e.rms_rad_s)
-        meas = PoseMeasurements(t, xyz, R, cov, np.zeros(len(t), int))
         bias = smoothed_gyro_bias(ImuSamples(imu.t - e.offset_s, imu.gyro, imu.accel), meas, T_imu_body, noise)
-        e = refine_offset(imu, bias, t, R, cov, R_ib, e)
+        e = refine_offset(gyro_attitude(imu.t, imu.gyro, bias), t, R, cov, R_ib, e)
         offset, std = e.offset_s, e.std_s
     progress("fuse", 1, 3)
-    meas = PoseMeasurements(t, xyz, R, cov, np.zeros(len(t), int))
     on_poses = ImuSamples(imu.t - offset, imu.gyro, imu.accel)
     if rate_hz is None:
         tq = np.unique(t)
