@@ -64,8 +64,6 @@ class ExportOptions:
     out_res: tuple[int, int] = (224, 224)  # width, height
     compression_level: int = 99
     mirror: str = "keep"  # keep | mask (UMI's --no_mirror) | swap (UMI's --mirror_swap)
-    inpaint_tags: bool = True
-    mask_gripper: bool = True
 
 
 @dataclass
@@ -250,10 +248,9 @@ def episode_image(frame: np.ndarray, tag_corners: list[np.ndarray], gripper_poly
     inpainted, gripper (and with mirror 'mask' the mirrors) filled black, crop
     and resize, then with 'swap' the mirrors' contents flipped left-right."""
     img = np.array(frame, copy=True)
-    if options.inpaint_tags:
-        for c in tag_corners:
-            inpaint_tag(img, c)
-    polys = list(gripper_polygons) if options.mask_gripper else []
+    for c in tag_corners:
+        inpaint_tag(img, c)
+    polys = list(gripper_polygons)
     if options.mirror == "mask":
         polys += mirror_polygons()
     fill_polygons(img, polys)

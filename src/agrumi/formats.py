@@ -757,17 +757,16 @@ class UmiReplayBufferWriter:
             first = int(episode_lengths[0]) if episode_lengths else 1
             for name, arr in lowdim.items():
                 data.create_array(name, data=arr, chunks=(first,) + arr.shape[1:], compressors=None)
-            self.n = int(ends[-1]) if len(ends) else 0
             self._images, self._buf, self._buf_start = None, [], 0
             self._pool, self._pending = ThreadPoolExecutor(max_workers=1), None
             if image_shape is not None:
-                self._images = data.create_array(camera, shape=(self.n,) + tuple(image_shape), chunks=(1,) + tuple(image_shape),
+                self._images = data.create_array(camera, shape=(int(ends[-1]) if len(ends) else 0,) + tuple(image_shape), chunks=(1,) + tuple(image_shape),
                                                  dtype=np.uint8, compressors=umi_jpegxl(level), fill_value=0)
         except BaseException:
             self.abort()
             raise
 
-    #: images written at once: zarr encodes a slice's chunks concurrently (1.8x here)
+    #: images written at once: zarr encodes a slice's chunks concurrently
     BATCH = 16
 
     def write_image(self, i: int, img: np.ndarray) -> None:
@@ -937,43 +936,13 @@ def _hf_features(features: dict) -> bytes:
     return json.dumps({"info": {"features": f}}).encode()
 
 
-class _Video:
-    """One AV1 (or H.264, when PyAV lacks SVT-AV1) stream at an integer rate, pts = frame number."""
-
-    def __init__(self, path: Path, width: int, height: int, fps: int) -> None:
-        import av
-
-        os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration to stderr otherwise
-
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.c = av.open(str(path), mode="w", format="mp4", options={"movflags": "faststart"})
-        codec = LEROBOT_VIDEO_CODEC if LEROBOT_VIDEO_CODEC in av.codecs_available else "libx264"
-        self.s = self.c.add_stream(codec, rate=fps)
-        self.s.width, self.s.height, self.s.pix_fmt = width, height, "yuv420p"
-        self.s.codec_context.gop_size = LEROBOT_VIDEO_G
-        self.s.options = {"crf": str(LEROBOT_VIDEO_CRF), "preset": str(LEROBOT_VIDEO_PRESET)} if codec == LEROBOT_VIDEO_CODEC else {"crf": "18"}
-        self.codec = "av1" if codec == LEROBOT_VIDEO_CODEC else "h264"
-        self.n = 0
-
-    def write(self, img: np.ndarray) -> None:
-        import av
-
-        fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
-        fr.pts = self.n
-        for p in self.s.encode(fr):
-            self.c.mux(p)
-        self.n += 1
-
-    def close(self) -> None:
-        for p in self.s.encode():
-            self.c.mux(p)
-        self.c.close()
-
-
 def write_lerobot(out: str | Path, episodes: list, frames: Iterable[tuple[int, np.ndarray]], options) -> None:
     """The dataset in ``out``, built in a folder beside it and renamed into place."""
+    import av
     import pyarrow as pa
     import pyarrow.parquet as pq
+
+    from .video import VideoWriter  # video imports formats: here, not at the top
 
     out = Path(out)
     check_lerobot_target(out)
@@ -1019,7 +988,12 @@ def write_lerobot(out: str | Path, episodes: list, frames: Iterable[tuple[int, n
                 for n, v in c.items():
                     cols.setdefault(n, []).append(v)
         # the video, streamed; image stats per episode
-        video = _Video(tmp / LEROBOT_VIDEO_PATH.format(video_key=LEROBOT_IMAGE_KEY, chunk_index=0, file_index=0), w, h, fps)
+        # lerobot's default encoder (SVT-AV1), or H.264 when PyAV was built without it
+        av1 = LEROBOT_VIDEO_CODEC in av.codecs_available
+        os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration to stderr otherwise
+        video_path = tmp / LEROBOT_VIDEO_PATH.format(video_key=LEROBOT_IMAGE_KEY, chunk_index=0, file_index=0)
+        video = VideoWriter(video_path, w, h, fps, *((LEROBOT_VIDEO_CRF, LEROBOT_VIDEO_PRESET, LEROBOT_VIDEO_CODEC) if av1
+                                                    else (18, "superfast", "libx264")), gop=LEROBOT_VIDEO_G, faststart=True)
         ends = np.cumsum(lengths)
         img_stats = [LerobotImageStats() for _ in episodes]
         all_img = LerobotImageStats()
@@ -1029,11 +1003,13 @@ def write_lerobot(out: str | Path, episodes: list, frames: Iterable[tuple[int, n
                 video.write(img)
                 img_stats[k].add(img)
                 all_img.add(img)
-        finally:
-            video.close()
-        if video.n != int(ends[-1]):
-            raise FormatError(f"{out}: the video gave {video.n} frames for {int(ends[-1])} steps")
-        features[LEROBOT_IMAGE_KEY]["info"] = {"video.height": h, "video.width": w, "video.codec": video.codec,
+        except BaseException:
+            video.abort()
+            raise
+        video.close()
+        if video.frames_written != int(ends[-1]):
+            raise FormatError(f"{out}: the video gave {video.frames_written} frames for {int(ends[-1])} steps")
+        features[LEROBOT_IMAGE_KEY]["info"] = {"video.height": h, "video.width": w, "video.codec": "av1" if av1 else "h264",
                                        "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": fps,
                                        "video.channels": 3, "has_audio": False, "video.g": LEROBOT_VIDEO_G,
                                        "video.crf": LEROBOT_VIDEO_CRF, "video.preset": LEROBOT_VIDEO_PRESET}

@@ -23,18 +23,21 @@ class VideoWriter:
     """H.264 MP4 writer. The file appears under its name only when ``close()``
     succeeds (it is written to a temporary path and renamed)."""
 
-    def __init__(self, path: str | Path, width: int, height: int, fps: float, crf: int = 18, preset: str = "superfast"):
+    def __init__(self, path: str | Path, width: int, height: int, fps: float, crf: int = 18, preset: str = "superfast",
+                 codec: str = "libx264", gop: int | None = None, faststart: bool = False):
         self._atomic = atomic_path(path)
         tmp = self._atomic.__enter__()
-        self._container = av.open(str(tmp), mode="w", format="mp4")
-        self._stream = self._container.add_stream("libx264", rate=_rate(fps))
+        self._container = av.open(str(tmp), mode="w", format="mp4", options={"movflags": "faststart"} if faststart else {})
+        self._stream = self._container.add_stream(codec, rate=_rate(fps))
         self._stream.width = width
         self._stream.height = height
         self._stream.pix_fmt = "yuv420p"
+        if gop is not None:
+            self._stream.codec_context.gop_size = gop
         # One encoder thread keeps the bitstream identical run to run; the
         # renderer already keeps both cores busy.
         self._stream.codec_context.thread_count = 1
-        self._stream.options = {"crf": str(crf), "preset": preset}
+        self._stream.options = {"crf": str(crf), "preset": str(preset)}
         self.frames_written = 0
 
     def write(self, rgb: np.ndarray) -> None:
