@@ -14,3 +14,11 @@ def timed(fn, repeat: int):
         result = fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times), result
+
+
+def demo_session(root, preset: str = "paper"):
+    """A session made by ``agrumi demo`` (seed 0): simulated, segmented, rig
+    calibrated with --refine, localized and tracked; returns its folder."""
+    from agrumi.pipeline import run_demo
+
+    return run_demo(root, preset=preset, seed=0).session

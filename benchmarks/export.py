@@ -21,18 +21,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import timed
+from common import demo_session, timed
 
 from agrumi import formats
 from agrumi.config import load_session
 from agrumi.video import VideoReader
-
-
-def prepare(root: Path) -> Path:
-    from agrumi.pipeline import run_demo
-
-    run_demo(root, preset="paper", seed=0)
-    return root
 
 
 def main() -> None:
@@ -41,7 +34,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        root = a.session or prepare(Path(tmp) / "paper")
+        root = a.session or demo_session(Path(tmp) / "paper")
         s = load_session(root)
         seg = formats.read_json(s.output / "segments.json")
         frames = sum(t["end_frame"] - t["start_frame"] for t in seg["tasks"] if t["complete"])

@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import demo_session
 
 from agrumi.config import load_session
 from agrumi.evaluation import ape, interpolate_poses, trajectory_errors
@@ -34,12 +35,6 @@ from agrumi.formats import read_json, read_rig_json, read_tum
 from agrumi.fusion import ImuSamples
 from agrumi.fusion_rl import RlOptions, fuse_rl
 from agrumi.track import METHODS, load_track_inputs, measurements, run_track, track_with
-
-
-def prepare(root: Path, preset: str) -> Path:
-    from agrumi.pipeline import run_demo
-
-    return run_demo(root, preset=preset, seed=0).session
 
 
 def errors(r, truth, blackouts) -> str:
@@ -80,13 +75,15 @@ def report(root: Path, repeat: int) -> None:
         print(errors(r, truth, blackouts) + f" {statistics.median(times):.2f} |")
 
     off = r.offsets
-    print("\n| clock | estimate (ms) | std (ms) | truth (ms) | error (ms) |")
-    print("|---|---|---|---|---|")
-    rows = [("IMU", off["imu"]["time_offset_s"], off["imu"]["std_s"], imu["time_offset_s"])]
-    rows += [(c, v["clock_offset_s"], v["std_s"], cams[c]) for c, v in off["cameras"].items() if v["clock_offset_s"] is not None]
-    for name, est, std, true in rows:
+    o_imu = off["imu"]["time_offset_s"]
+    print("\n| clock | estimate (ms) | std (ms) | truth (ms) | error (ms) | error of the rates alone, before the attitude refinement (ms) |")
+    print("|---|---|---|---|---|---|")
+    rows = [("IMU", o_imu, off["imu"]["std_s"], imu["time_offset_s"], o_imu)]
+    rows += [(c, v["clock_offset_s"], v["std_s"], cams[c], v["rates"]["relative_to_imu_s"] - o_imu)
+             for c, v in off["cameras"].items() if v["clock_offset_s"] is not None]
+    for name, est, std, true, rates in rows:
         sd = f"{std * 1e3:.2f}" if std is not None else "-"
-        print(f"| {name} | {est * 1e3:.2f} | {sd} | {true * 1e3:.2f} | {(est - true) * 1e3:+.2f} |")
+        print(f"| {name} | {est * 1e3:.2f} | {sd} | {true * 1e3:.2f} | {(est - true) * 1e3:+.2f} | {(rates - true) * 1e3:+.2f} |")
     g, g_true = r.gravity, np.asarray(imu["gravity_world_m_s2"])
     tilt = np.degrees(np.arccos(-g_true[2] / np.linalg.norm(g_true)))
     print(f"\ngravity: {np.round(g, 3).tolist()} m/s^2, truth {np.round(g_true, 3).tolist()}, error "
@@ -143,7 +140,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        roots = a.sessions or [prepare(Path(tmp) / p, p) for p in ("paper", "occlusion")]
+        roots = a.sessions or [demo_session(Path(tmp) / p, p) for p in ("paper", "occlusion")]
         for root in roots:
             report(root, a.repeat)
 
