@@ -223,9 +223,9 @@ REFINE_WINDOW_S = 4.0
 
 def smoothed_gyro_bias(imu: ImuSamples, meas: PoseMeasurements, T_imu_body: np.ndarray, noise: NoiseModel) -> np.ndarray:
     """The smoother's gyro bias at every IMU sample (IMU and poses on one clock).
-    It is far better than the rates' constant (0.3-0.5 against 1-10 mrad/s on
-    the presets), and poses a few ms off in time hardly move it: their error,
-    about omega times the shift, averages out."""
+    It follows the bias's drift, where the rates give one constant, and poses a
+    few ms off in time hardly move it: their error, about omega times the
+    shift, averages out."""
     f = fuse(imu, meas, meas.t, T_imu_body, noise, FusionOptions(smooth=True))
     return np.stack([np.interp(imu.t, meas.t, f.bias_gyro[:, j]) for j in range(3)], axis=1)
 
@@ -303,8 +303,7 @@ def refine_extrinsics(inputs: TrackInputs, offsets: dict) -> dict[str, dict]:
         var = np.trace(c.cov[inside][:, 0:3, 0:3], axis1=1, axis2=2) / 3 + f.pos_std ** 2
         d0 = np.linalg.norm(dst - src, axis=1)
         keep = d0 < 5 * np.median(d0)
-        # the positions fix it (they span the workspace); taking the rotation from
-        # the orientations instead did no better (docs/benchmarks.md)
+        # the positions fix it: they span the workspace
         R, t, _ = umeyama(src[keep], dst[keep], weights=1 / var[keep])
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R, t
