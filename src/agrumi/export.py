@@ -267,11 +267,10 @@ def _tag_corners(detections: list[dict], frame: int) -> list[np.ndarray]:
     return [np.asarray(v["corners"], float).reshape(4, 2) for v in detections[frame]["tag_dict"].values()]
 
 
-def episode_frames(episodes: list[Episode], options: ExportOptions, progress: ProgressFn = no_progress,
-                   done: int = 0, total: int = 0):
+def episode_frames(episodes: list[Episode], options: ExportOptions, progress: ProgressFn = no_progress):
     """(buffer index, image) of every episode frame, in order, session by
     session, each video decoded once from its start to its last episode's end."""
-    k = 0
+    k, done, total = 0, 0, sum(e.length for e in episodes)
     by_session: dict[Path, list[Episode]] = {}
     for ep in episodes:
         by_session.setdefault(ep.session.root, []).append(ep)
@@ -389,14 +388,14 @@ def run_export(session_paths: list[str | Path], out: str | Path, fmt: str = "umi
         w = formats.UmiReplayBufferWriter(out, [e.length for e in episodes], umi_lowdim(episodes),
                                           (options.out_res[1], options.out_res[0], 3), options.compression_level)
         try:
-            for i, img in episode_frames(episodes, options, progress, 0, total):
+            for i, img in episode_frames(episodes, options, progress):
                 w.write_image(i, img)
         except BaseException:
             w.abort()
             raise
         w.close()
     else:
-        formats.write_lerobot(out, episodes, episode_frames(episodes, options, progress, 0, total), options)
+        formats.write_lerobot(out, episodes, episode_frames(episodes, options, progress), options)
     res.seconds_images = time.perf_counter() - t0
     progress("export", total, total)
     return res
