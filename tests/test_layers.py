@@ -6,7 +6,7 @@ from pathlib import Path
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "agrumi"
 #: arrays in, arrays out: these never read or write files
-PURE_MATH = ["geometry.py", "camera.py", "imu.py", "events.py", "evaluation.py", "fusion.py", "fusion_rl.py", "sim/motion.py", "sim/raycast.py", "sim/imu_synth.py"]
+PURE_MATH = ["geometry.py", "camera.py", "imu.py", "events.py", "evaluation.py", "fusion.py", "fusion_rl.py", "clocksync.py", "flow.py", "verdict.py", "sim/motion.py", "sim/raycast.py", "sim/imu_synth.py"]
 IO_MODULES = {"formats", "video", "cli", "pipeline", "av", "yaml", "typer", "rich"}
 
 

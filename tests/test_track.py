@@ -18,13 +18,12 @@ from agrumi.formats import (
     read_tum,
     read_umi_camera_trajectory,
 )
+from agrumi.clocksync import body_rates, estimate_time_offset, local_minima
 from agrumi.fusion import (
     ImuSamples,
     PoseMeasurements,
-    body_rates,
     check_imu,
     check_overlap,
-    estimate_time_offset,
     interpolate_markers,
 )
 from agrumi.pipeline import track_errors
@@ -57,23 +56,25 @@ def test_time_offset_from_exact_rates_is_exact(quick_session):
 
 
 def test_track_recovers_the_clock_offsets(demo_result):
-    """time_offsets.json against the simulator's offsets: the cameras' clocks
-    relative to the IMU within 1.5 ms (the gyro attitude refinement; the rates
-    alone are 3-4 ms off here), and every offset to the session clock within
-    10 ms (the paper preset, with 3x the storage-marker pixels, reaches 1 ms:
-    docs/benchmarks.md)."""
+    """time_offsets.json against the simulator's offsets: the IMU's to the
+    session clock (from the video's roll against the gyro) and every camera's
+    within 2 ms (the forward filter's innovations; the rates alone are 3-4 ms
+    off here), each with a decisive margin and no warning."""
     root = demo_result.session
     truth, cams = _truth(root)
     off = read_json(root / "output/time_offsets.json")
-    assert abs(off["imu"]["time_offset_s"] - truth["time_offset_s"]) < 0.010, off["imu"]
+    assert abs(off["imu"]["time_offset_s"] - truth["time_offset_s"]) < 0.002, off["imu"]
+    # margin None: the cost had a single minimum over the search
+    assert off["imu"]["method"].startswith("on-board video") and (off["imu"]["margin"] or 9) > 1.5, off["imu"]
+    assert off["warnings"] == [], off["warnings"]
     for cam, c in off["cameras"].items():
-        assert c["method"] == "gyro attitude", c
-        assert abs(c["relative_to_imu_s"] - (cams[cam] + truth["time_offset_s"])) < 0.0015, (cam, c)
+        assert c["method"].startswith("forward filter's innovations"), c
+        assert abs(c["relative_to_imu_s"] - (cams[cam] + truth["time_offset_s"])) < 0.002, (cam, c)
         # the rates' estimate is kept beside it, and was the worse
         rates_err = abs(c["rates"]["relative_to_imu_s"] - (cams[cam] + truth["time_offset_s"]))
         assert rates_err > abs(c["relative_to_imu_s"] - (cams[cam] + truth["time_offset_s"])), (cam, c)
-        assert abs(c["clock_offset_s"] - cams[cam]) < 0.010, (cam, c)
-        assert c["std_s"] > 0
+        assert abs(c["clock_offset_s"] - cams[cam]) < 0.002, (cam, c)
+        assert 0 < c["std_s"] < 0.002 and (c["margin"] or 9) > 1.5, c
     # the session.yaml value (0) is 25 ms off: the estimate is an improvement
     assert abs(off["imu"]["nominal_s"] - truth["time_offset_s"]) > 0.02
 
@@ -121,7 +122,7 @@ def test_smoother_bridges_a_one_second_blackout(quick_session):
     markers drift further, and the smoother's std grows there."""
     from dataclasses import replace
 
-    from agrumi.track import CameraPoses
+    from agrumi.clocksync import CameraPoses
 
     s = load_session(quick_session)
     truth, cams = _truth(quick_session)
@@ -208,26 +209,91 @@ def test_bad_imu_and_poses_are_clear_errors(tmp_path, quick_session):
 
 
 def test_a_camera_too_rarely_seen_to_time_is_left_out(tmp_path, quick_session):
-    """A camera with fewer than 40 multi-marker frames cannot be timed: its poses
-    are dropped (and said so), the others still give a trajectory."""
+    """A camera with fewer than 30 poses cannot be timed: its poses are dropped,
+    with a warning, and the others still give a trajectory; one with few
+    two-marker frames but enough poses is timed from its single-marker ones."""
     import shutil
 
     dst = tmp_path / "s"
     shutil.copytree(quick_session, dst)
     lines = (dst / "output/marker_poses.csv").read_text().splitlines()
     cam1 = [x for x in lines[1:] if x.startswith("cam1,")]
-    kept = [lines[0]] + [x for x in lines[1:] if x.startswith("cam0,")] + cam1[:30]
+    posed = [x for x in cam1 if int(x.split(",")[10]) >= 1 and x.split(",")[12] == "0"]
+    kept = [lines[0]] + [x for x in lines[1:] if x.startswith("cam0,")] + posed[:25]
     (dst / "output/marker_poses.csv").write_text("\n".join(kept) + "\n")
     r = run_track(dst)
     c1 = r.offsets["cameras"]["cam1"]
-    assert c1["clock_offset_s"] is None and "frames with two or more body markers" in c1["dropped"]
+    assert c1["clock_offset_s"] is None and "only 25 frames with a body-marker pose" in c1["dropped"]
+    assert any(w.startswith("cam1: not used") for w in r.offsets["warnings"])
     assert r.offsets["cameras"]["cam0"]["clock_offset_s"] is not None
     pos_rmse, _, rot_rmse, _ = track_errors(load_session(dst), r)
     assert pos_rmse < 0.02 and rot_rmse < 1.0, (pos_rmse, rot_rmse)
+    # cam1's single-marker poses alone (every two-marker frame removed) still time it
+    _, cams = _truth(quick_session)
+    truth_imu, _ = _truth(quick_session)
+    single = [x for x in cam1 if int(x.split(",")[10]) <= 1]
+    (dst / "output/marker_poses.csv").write_text("\n".join([lines[0]] + [x for x in lines[1:] if x.startswith("cam0,")] + single) + "\n")
+    r = run_track(dst)
+    c1 = r.offsets["cameras"]["cam1"]
+    assert c1["method"].startswith("forward filter's innovations"), c1
+    assert c1["rates_from"] is None or c1["rates_from"].startswith("every pose"), c1
+    assert abs(c1["clock_offset_s"] - cams["cam1"]) < 0.003, (c1, cams)
     # with no camera left, a clear error
-    (dst / "output/marker_poses.csv").write_text("\n".join([lines[0]] + cam1[:30]) + "\n")
+    (dst / "output/marker_poses.csv").write_text("\n".join([lines[0]] + posed[:25]) + "\n")
     with pytest.raises(InputError, match="no camera can be timed against the IMU: cam1: only"):
         run_track(dst)
+
+
+def test_local_minima_are_separated_and_ordered():
+    """local_minima keeps the lowest minima, best first, none closer than the
+    separation, and skips the infinite (uncovered) shifts."""
+    grid = np.arange(0, 1.0, 0.01)
+    cost = np.cos(2 * np.pi * 5 * grid) + 0.1 * grid  # minima every 0.2 s, rising
+    cost[:5] = np.inf
+    m = local_minima(grid, cost, k=3, separation_s=0.05)
+    assert [round(o, 2) for o, _ in m] == [0.1, 0.3, 0.5]
+    assert m[0][1] < m[1][1] < m[2][1]
+    assert local_minima(grid, np.full(len(grid), np.inf)) == []
+
+
+def test_repeated_motion_does_not_fool_the_camera_clock():
+    """Harvesting repeats: a camera 3.21 s late on a gyro that twists the same
+    way every 2 s (plus a little variety) is found among the rates' near-equal
+    minima by the gyro attitude, with a margin; on exactly periodic motion
+    the margin says the choice is ambiguous."""
+    from scipy.spatial.transform import Rotation
+
+    from agrumi.clocksync import AMBIGUOUS_MARGIN, CameraPoses, camera_offset
+
+    rng = np.random.default_rng(4)
+    t_g = np.arange(0, 30, 1 / 200)
+
+    def rate(t, variety):
+        a = 1 + variety * np.sin(0.37 * t)  # each repetition a little different
+        return np.stack([0.3 * np.sin(2 * np.pi * t / 2.0), 0.2 * np.cos(2 * np.pi * t / 4.0) * variety,
+                         6 * a * np.exp(-((t % 2.0) - 1.0) ** 2 / 0.02)], axis=1)
+
+    for variety, decisive in ((0.3, True), (0.0, False)):
+        w = rate(t_g, variety)
+        R = np.empty((len(t_g), 3, 3))
+        R[0] = np.eye(3)
+        steps = Rotation.from_rotvec(w[:-1] / 200).as_matrix()
+        for k in range(len(t_g) - 1):
+            R[k + 1] = R[k] @ steps[k]
+        d_true = 3.21  # IMU time - camera time
+        t_cam = np.arange(0.5, 26, 1 / 30)
+        idx = np.searchsorted(t_g, t_cam + d_true)
+        noise = Rotation.from_rotvec(rng.normal(0, np.radians(0.3), (len(t_cam), 3))).as_matrix()
+        cov = np.tile(np.diag([1e-6] * 3 + [np.radians(0.3) ** 2] * 3), (len(t_cam), 1, 1))
+        cam = CameraPoses(t_cam, np.zeros((len(t_cam), 3)), R[idx] @ noise, cov, np.full(len(t_cam), 2))
+        imu = ImuSamples(t_g, w + rng.normal(0, 0.01, w.shape), np.zeros_like(w))
+        r = camera_offset(imu, cam, np.eye(3), center=0.0)
+        if decisive:
+            assert abs(r["estimate"].offset_s - d_true) < 0.003, r["candidates"]
+            assert r["margin"] > AMBIGUOUS_MARGIN, r["margin"]
+        else:
+            # exactly periodic (2 s): candidates 2 s apart fit alike
+            assert r["margin"] < AMBIGUOUS_MARGIN, r["candidates"]
 
 
 def test_marker_baseline_keeps_the_better_of_two_poses_at_one_instant():
@@ -272,3 +338,32 @@ def test_refine_rig_undoes_a_moved_camera(quick_session):
     e = {name: track_errors(s, track_with(x, offsets, "smoother"))[0] for name, x in
          (("true", inputs), ("knocked", knocked), ("refined", replace(knocked, cameras=apply_extrinsics(knocked.cameras, corr))))}
     assert e["refined"] < e["knocked"] / 3 and e["refined"] < 1.3 * e["true"], e
+
+
+def test_track_repose_a_camera_that_disagrees_with_the_rig(tmp_path, quick_session):
+    """rig.json with cam1 2 cm and 1.5 deg off: agrumi track sees cam1's poses
+    sit off the fused trajectory, re-poses it against the IMU and cam0 with a
+    warning, and the trajectory's error falls back near the true rig's."""
+    import shutil
+
+    from scipy.spatial.transform import Rotation
+
+    from agrumi.formats import write_rig_json
+    from agrumi.localize import run_localize
+
+    s = load_session(quick_session)
+    base = track_errors(s, run_track(quick_session))[0]
+    dst = tmp_path / "s"
+    shutil.copytree(quick_session, dst)
+    rig = read_rig_json(dst / "output/rig.json")
+    knock = np.eye(4)
+    knock[:3, :3] = Rotation.from_rotvec(np.radians(1.5) * np.array([0.0, 0.6, 0.8])).as_matrix()
+    knock[:3, 3] = [0.02, 0.0, 0.0]
+    write_rig_json(dst / "output/rig.json", {n: (knock @ T if n == "cam1" else T, off, {}) for n, (T, off) in rig.items()})
+    run_localize(dst)
+    r = run_track(dst)
+    assert r.rig_corrections is not None and set(r.rig_corrections) == {"cam1"}, r.offsets["warnings"]
+    assert any(w.startswith("cam1: its poses disagreed with the rig") for w in r.offsets["warnings"])
+    assert (dst / "output/rig_refined.json").is_file()
+    err = track_errors(load_session(dst), r)[0]
+    assert err < 1.5 * base + 0.001, (err, base)

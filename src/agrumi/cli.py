@@ -200,6 +200,12 @@ def track(
     from .track import run_track
 
     r = _run(quiet, run_track, session, method=method, max_imu_gap_s=max_imu_gap, refine_rig=refine_rig)
+    # what cannot be trusted is said on stderr, --quiet or not
+    for w in r.offsets.get("warnings", []):
+        err.print(f"[yellow]warning: {w}[/]")
+    for v in (r.verdicts or {}).get("tasks", []):
+        if v["verdict"] == "bad":
+            err.print(f"[red]warning: task {v['index']} trajectory bad: {'; '.join(v['reasons'])}[/]")
     if quiet:
         return
     o = r.offsets
@@ -220,6 +226,26 @@ def track(
         out.print(f"Gravity in the world frame {np.round(r.gravity, 3).tolist()} m/s^2; pose measurements used {r.accepted}, "
                   f"gated out {r.rejected}")
     out.print(f"{len(r.t)} frames, {int(r.lost.sum())} outside the marker poses' span (lost). Wrote " + ", ".join(str(x.name) for x in r.outputs))
+    if r.verdicts:
+        out.print(verdict_table(r.verdicts))
+        for v in r.verdicts["tasks"]:
+            for why in v["reasons"]:
+                out.print(f"  task {'-' if v['index'] is None else v['index']}: {why}")
+
+
+def verdict_table(verdicts: dict) -> Table:
+    """output/verdicts.json as a table: one row per task."""
+    table = Table(title=f"Trajectory verdicts (session: {verdicts['session']})")
+    for col in ("task", "s", "verdict", "poses", "cover", "gap s", "chi2", "storage mm", "roll rad/s"):
+        table.add_column(col)
+    colour = {"ok": "green", "suspect": "yellow", "bad": "red"}
+    for v in verdicts["tasks"]:
+        f = v["figures"]
+        table.add_row("-" if v["index"] is None else str(v["index"]), f"{v['start_time']:.1f}-{v['end_time']:.1f}",
+                      f"[{colour[v['verdict']]}]{v['verdict']}[/]", str(f.get("poses")), f"{f.get('coverage', 0):.0%}",
+                      f"{f.get('longest_gap_s', float('nan')):.2f}", f"{f.get('median_pose_chi2', float('nan')):.2f}",
+                      f"{f.get('storage_spread_m', float('nan')) * 1e3:.1f}", f"{f.get('video_roll_rms_rad_s', float('nan')):.2f}")
+    return table
 
 
 def _pose7(text: str, option: str) -> np.ndarray:
@@ -494,6 +520,7 @@ def export(
     out_res: str = typer.Option("224,224", help="Image width,height."),
     compression_level: int = typer.Option(99, help="JPEG XL level of the umi images (UMI: 99, lossy)."),
     mirror: str = typer.Option("keep", help="keep, mask (UMI's --no_mirror) or swap (UMI's --mirror_swap) the gripper's mirrors."),
+    accept: str = typer.Option("suspect", help="The worst trajectory verdict (output/verdicts.json) exported: ok, suspect (the default: bad tasks are dropped) or bad (every task)."),
     quiet: bool = QuietOpt,
 ) -> None:
     """Each complete task of the sessions as one training episode."""
@@ -505,8 +532,11 @@ def export(
             raise ValueError
     except ValueError:
         _fail(AgrumiError(f"--out-res: expected two positive integers 'width,height', got '{out_res}'"))
+    if accept not in ("ok", "suspect", "bad"):
+        _fail(AgrumiError(f"--accept: '{accept}' is not one of ok, suspect, bad"))
     opts = ExportOptions(max_pos_std_m=max_pos_std, max_since_update_s=max_gap, max_lost_frames=max_lost,
-                         min_episode_frames=min_frames, out_res=(w, h), compression_level=compression_level, mirror=mirror)
+                         min_episode_frames=min_frames, out_res=(w, h), compression_level=compression_level, mirror=mirror,
+                         accept_verdict=accept)
     r = _run(quiet, run_export, sessions, output, format, opts)
     if quiet:
         return

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from .errors import AgrumiError
+from .flow import RotationTracker
 from .markers import (
     TrackingDetector,
     aruco_cells,
@@ -46,6 +47,8 @@ class MarkerJob:
     mask: np.ndarray | None = None  # uint8, 255 = ignore
     tracker: dict | None = field(default_factory=dict)  # TrackingDetector options; None = full search
     edge_refine: bool = False  # corners from the edges (markers.refine_corners_by_edges), for small markers
+    rotation: bool = False  # with ``camera``: the camera's frame-to-frame rotation too (flow.RotationTracker)
+    fixed_box: np.ndarray | None = None  # for the rotation: what moves with the camera (flow.gripper_box)
 
 
 @dataclass
@@ -57,6 +60,10 @@ class Detections:
     width: int
     height: int
     fps: float
+    #: with ``MarkerJob.rotation``: (N,4) rotation vector from the previous frame
+    #: (rad, camera frame) and inlier tracks; NaN where there is none (the first
+    #: frame of each decoded range, too few tracks)
+    rotations: np.ndarray | None = None
 
 
 def detect_markers(jobs: list[MarkerJob], label: str = "detect", progress: ProgressFn = no_progress,
@@ -100,8 +107,9 @@ def detect_markers(jobs: list[MarkerJob], label: str = "detect", progress: Progr
     progress(label, total, total)
     out = []
     for k, (index, fps, w, h) in enumerate(metas):
-        tag_dicts = [t for (j, _, _), r in zip(units, results) if j == k for t in r]
-        out.append(Detections(np.arange(len(tag_dicts)) / fps, tag_dicts, w, h, fps))
+        tag_dicts = [t for (j, _, _), (r, _) in zip(units, results) if j == k for t in r]
+        rot = np.concatenate([x for (j, _, _), (_, x) in zip(units, results) if j == k]) if jobs[k].rotation else None
+        out.append(Detections(np.arange(len(tag_dicts)) / fps, tag_dicts, w, h, fps, rot))
     return out
 
 
@@ -114,25 +122,29 @@ def _init_worker(counts) -> None:
     cv2.setNumThreads(1)  # one core per worker
 
 
-def _detect_unit(job: MarkerJob, index: FrameIndex, u: int, start: int, stop: int) -> list[dict]:
+def _detect_unit(job: MarkerJob, index: FrameIndex, u: int, start: int, stop: int) -> tuple[list[dict], np.ndarray]:
     def report(i: int) -> None:
         _COUNTS[u] = i
 
     return _detect_range(job, index, start, stop, report)
 
 
-def _detect_range(job: MarkerJob, index: FrameIndex, start: int, stop: int, report) -> list[dict]:
+def _detect_range(job: MarkerJob, index: FrameIndex, start: int, stop: int, report) -> tuple[list[dict], np.ndarray]:
     if job.tracker is not None:
         finder = TrackingDetector(job.dictionary, set(job.ids), **job.tracker)
     else:
         full = aruco_detector(job.dictionary)
         finder = lambda g: {k: v for k, v in detect_aruco(full, g).items() if k in job.ids}  # noqa: E731
     keep = None if job.mask is None else cv2.bitwise_not(job.mask)
+    rotation = RotationTracker(job.camera, job.mask, job.fixed_box) if job.rotation else None
     out: list[dict] = []
+    rot: list[np.ndarray] = []
     whole = start == 0 and stop == len(index.pts)
     with VideoReader(job.video) as r:
         # one decoder thread per worker when the video is split: the workers fill the cores
         for gray in r.frame_range(start, stop, index, gray=True, threads=0 if whole else 1):
+            if rotation is not None:
+                rot.append(rotation(gray))
             if keep is not None:
                 gray = cv2.bitwise_and(gray, keep)
             tags = {}
@@ -149,4 +161,4 @@ def _detect_range(job: MarkerJob, index: FrameIndex, start: int, stop: int, repo
             if len(out) % 10 == 0:
                 report(len(out))
     report(len(out))
-    return out
+    return out, np.array(rot).reshape(-1, 4)

@@ -138,10 +138,9 @@ class EvaluationResult:
 def session_estimates(session) -> dict[str, Trajectory]:
     """Every ``agrumi track`` method on the session, at every on-board frame
     (the same inputs and clock offsets for all)."""
-    from .track import METHODS, clock_offsets, load_track_inputs, track_with
+    from .track import METHODS, load_track_inputs, timed_inputs, track_with
 
-    inputs = load_track_inputs(session.root)
-    offsets = clock_offsets(inputs)
+    inputs, offsets = timed_inputs(load_track_inputs(session.root))
     out = {}
     for m in METHODS:
         r = track_with(inputs, offsets, m)

@@ -64,6 +64,10 @@ class ExportOptions:
     out_res: tuple[int, int] = (224, 224)  # width, height
     compression_level: int = 99
     mirror: str = "keep"  # keep | mask (UMI's --no_mirror) | swap (UMI's --mirror_swap)
+    #: the worst trajectory verdict (output/verdicts.json) a task may have and
+    #: still be exported: "ok", "suspect" (the default: bad tasks are dropped)
+    #: or "bad" (keep every task)
+    accept_verdict: str = "suspect"
 
 
 @dataclass
@@ -145,6 +149,7 @@ def session_episodes(session: Session, options: ExportOptions) -> tuple[list[Epi
                          f"(check 'agrumi segment {session.root}' and its segments.png)")
     width = _fill_gaps(signals["width_m"])
     rotvec = Rotation.from_quat(q).as_rotvec()
+    verdicts = _task_verdicts(session)
     usage = SessionUsage(session.config.name, n / fps, fps)
     episodes = []
     for task in tasks:
@@ -164,6 +169,8 @@ def session_episodes(session: Session, options: ExportOptions) -> tuple[list[Epi
                 why = f"position std up to {pos_std * 1e3:.1f} mm, over {options.max_pos_std_m * 1e3:.1f} mm"
             elif not gap <= options.max_since_update_s:
                 why = f"{gap:.2f} s without a marker pose, over {options.max_since_update_s:.2f} s"
+            elif k in verdicts and VERDICTS.index(verdicts[k]["verdict"]) > VERDICTS.index(options.accept_verdict):
+                why = f"trajectory {verdicts[k]['verdict']}: " + "; ".join(verdicts[k]["reasons"])
         if why is not None:
             usage.dropped.append((k, why))
             continue
@@ -173,6 +180,15 @@ def session_episodes(session: Session, options: ExportOptions) -> tuple[list[Epi
         usage.used_s += (b - a) / fps
         usage.episodes += 1
     return episodes, usage
+
+
+VERDICTS = ("ok", "suspect", "bad")
+
+
+def _task_verdicts(session: Session) -> dict[int, dict]:
+    """{task index: its entry in output/verdicts.json} (``agrumi track``)."""
+    path = _need(session, "verdicts.json", "track")
+    return {int(v["index"]): v for v in formats.read_json(path).get("tasks", []) if v.get("index") is not None}
 
 
 def _longest_gap(since: np.ndarray, fps: float) -> float:

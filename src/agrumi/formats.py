@@ -660,9 +660,35 @@ def read_rig_json(path: str | Path) -> dict[str, tuple[np.ndarray, float | None]
     return out
 
 
+
+def read_rig_covariances(path: str | Path) -> dict[str, np.ndarray | None]:
+    """{camera: 6x6 covariance of [position m, rotation rad] of T_world_cam, or None}
+    of a rig.json: None for a camera without ``cov_6x6`` (rig.json files written
+    before it existed, the simulator's ground truth, ``rig_refined.json``) or
+    with it null."""
+    path = Path(path)
+    read_rig_json(path)  # the same checks of the cameras and their poses
+    out = {}
+    for name, c in read_json(path)["cameras"].items():
+        cov = c.get("cov_6x6")
+        if cov is None:
+            out[name] = None
+            continue
+        try:
+            cov = np.asarray(cov, dtype=float)
+        except (TypeError, ValueError):
+            cov = np.zeros(0)
+        if cov.shape != (6, 6) or not np.all(np.isfinite(cov)) or not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-12):
+            raise FormatError(f"{path}: cameras.{name}.cov_6x6 must be a symmetric 6x6 matrix of numbers or null")
+        out[name] = cov
+    return out
+
 # -- marker_poses.csv ------------------------------------------------------------------
 MARKER_POSE_COLUMNS = (["camera", "frame", "t", "x", "y", "z", "qx", "qy", "qz", "qw", "n_markers", "rms_px", "ambiguous"]
-                       + [f"cov_{r}{c}" for r in range(6) for c in range(6)])
+                       + [f"cov_{r}{c}" for r in range(6) for c in range(6)]
+                       + ["alt_x", "alt_y", "alt_z", "alt_qx", "alt_qy", "alt_qz", "alt_qw"])
+#: marker_poses.csv before the alternative pose columns: still read
+_MARKER_POSE_COLUMNS_V1 = MARKER_POSE_COLUMNS[:-7]
 
 
 def write_marker_poses(path: str | Path, rows: dict[str, list[dict]]) -> None:
@@ -681,17 +707,32 @@ def write_marker_poses(path: str | Path, rows: dict[str, list[dict]]) -> None:
         for cam, frames in rows.items():
             for r in frames:
                 if r["T"] is None:
-                    w.writerow([cam, r["frame"], f"{r['t']:.6f}"] + ["nan"] * 7 + [0, "nan", 0] + ["nan"] * 36)
+                    w.writerow([cam, r["frame"], f"{r['t']:.6f}"] + ["nan"] * 7 + [0, "nan", 0] + ["nan"] * 43)
                     continue
                 t, q = pose_from_transform(r["T"])
+                alt = ["nan"] * 7
+                if r.get("T_alt") is not None:
+                    ta, qa = pose_from_transform(r["T_alt"])
+                    alt = [f"{v:.9g}" for v in (*ta, *qa)]
                 w.writerow([cam, r["frame"], f"{r['t']:.6f}"] + [f"{v:.9g}" for v in (*t, *q)]
-                           + [r["n_markers"], f"{r['rms_px']:.4g}", int(r["ambiguous"])] + [f"{v:.6g}" for v in np.asarray(r["cov"]).ravel()])
+                           + [r["n_markers"], f"{r['rms_px']:.4g}", int(r["ambiguous"])] + [f"{v:.6g}" for v in np.asarray(r["cov"]).ravel()]
+                           + alt)
 
 
 def read_marker_poses(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
-    """{camera: {column: array}} of a marker_poses.csv, plus ``cov`` (N,6,6)."""
+    """{camera: {column: array}} of a marker_poses.csv, plus ``cov`` (N,6,6) and
+    the ``alt_*`` columns (NaN in a file written before them)."""
     path = Path(path)
-    rows = _csv_rows(path, MARKER_POSE_COLUMNS, f"the marker_poses header ({', '.join(MARKER_POSE_COLUMNS[:13])}, cov_00..cov_55)")
+    expected = f"the marker_poses header ({', '.join(MARKER_POSE_COLUMNS[:13])}, cov_00..cov_55, alt_x..alt_qw)"
+    try:
+        with open(path, newline="") as fh:
+            first = fh.readline().strip().split(",")
+    except (FileNotFoundError, UnicodeDecodeError):
+        first = []
+    if first == _MARKER_POSE_COLUMNS_V1:
+        rows = [(k, r + ["nan"] * 7) for k, r in _csv_rows(path, _MARKER_POSE_COLUMNS_V1, expected)]
+    else:
+        rows = _csv_rows(path, MARKER_POSE_COLUMNS, expected)
     out: dict[str, list] = {}
     for k, r in rows:
         try:
@@ -704,7 +745,9 @@ def read_marker_poses(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
         d = {name: a[:, i] for i, name in enumerate(MARKER_POSE_COLUMNS[1:13])}
         d["frame"], d["n_markers"] = d["frame"].astype(int), d["n_markers"].astype(int)
         d["ambiguous"] = d["ambiguous"].astype(bool)
-        d["cov"] = a[:, 12:].reshape(-1, 6, 6)
+        d["cov"] = a[:, 12:48].reshape(-1, 6, 6)
+        for i, name in enumerate(MARKER_POSE_COLUMNS[-7:]):
+            d[name] = a[:, 48 + i]
         res[cam] = d
     return res
 

@@ -83,6 +83,9 @@ class FusedTrajectory:
     since_update: np.ndarray  # (K,) s since the last accepted pose measurement (inf before the first)
     accepted: int = 0
     rejected: int = 0
+    #: (M,) each pose measurement's normalised innovation squared in the
+    #: forward pass (chi-square with 6 dof when the model holds), gated or not
+    nis: np.ndarray | None = None
 
 
 # -- SO(3) helpers, vectorised -----------------------------------------------------------
@@ -171,217 +174,6 @@ def check_overlap(imu: ImuSamples, meas: PoseMeasurements) -> None:
     if meas.t[-1] < imu.t[0] or meas.t[0] > imu.t[-1]:
         raise InputError(f"no overlap in time: the IMU covers {imu.t[0]:.3f}..{imu.t[-1]:.3f} s and the poses "
                          f"{meas.t[0]:.3f}..{meas.t[-1]:.3f} s (on the same clock, after the time offsets)")
-
-
-# -- time offsets ---------------------------------------------------------------------
-def body_rates(t: np.ndarray, R: np.ndarray, max_dt: float, lag: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean angular velocity in the body frame between rotations ``lag`` samples
-    apart that are at most ``lag * max_dt`` apart in time: (start times, end
-    times, (n,3) rad/s). A longer lag averages the pose noise down."""
-    dt = t[lag:] - t[:-lag]
-    ok = (dt > 0) & (dt <= lag * max_dt)
-    w = so3_log(np.einsum("nji,njk->nik", R[:-lag], R[lag:]))  # R_a^T R_b
-    return t[:-lag][ok], t[lag:][ok], w[ok] / dt[ok, None]
-
-
-@dataclass(frozen=True)
-class OffsetEstimate:
-    offset_s: float  # the gyro at t + offset matches the rates at t
-    std_s: float
-    n: int
-    rms_rad_s: float
-
-
-def estimate_time_offset(t_gyro: np.ndarray, gyro: np.ndarray, t_a: np.ndarray, t_b: np.ndarray, rate: np.ndarray,
-                         span_s: float = 1.0, step_s: float = 0.0025) -> OffsetEstimate:
-    """Offset o such that the gyro over [t_a + o, t_b + o] averages to the angular
-    velocity ``rate`` (n,3, in the gyro's frame) that poses give over [t_a, t_b].
-
-    Coarse: the mean squared difference of the vectors, the gyro's constant bias
-    removed (a plain cross-correlation favours shifts that put the gyro's
-    fastest twists under any rotation, and the external cameras mostly see the
-    gripper when it turns slowly), over +-``span_s``. Fine: the same cost near
-    its minimum, minimised by a parabola, with rates whose residual is far out
-    (a flipped pose) left out; the standard deviation comes from the
-    Gauss-Newton curvature and the residual."""
-    # the gyro's running integral: its mean over any interval is a difference
-    G = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (gyro[1:] + gyro[:-1]) * np.diff(t_gyro)[:, None], axis=0)])
-    span = (t_b - t_a)[:, None]
-
-    def mean_gyro(o: float, m: np.ndarray) -> np.ndarray:
-        ga = np.stack([np.interp(t_a[m] + o, t_gyro, G[:, j]) for j in range(3)], axis=1)
-        gb = np.stack([np.interp(t_b[m] + o, t_gyro, G[:, j]) for j in range(3)], axis=1)
-        return (gb - ga) / span[m]
-
-    def inside(o: float) -> np.ndarray:
-        return (t_a + o > t_gyro[0]) & (t_b + o < t_gyro[-1])
-
-    grid = np.arange(-span_s, span_s + step_s / 2, step_s)
-    score = np.full(len(grid), np.inf)
-    masks = [inside(o) for o in grid]
-    cover = np.array([m.sum() for m in masks])
-    for k, (o, m) in enumerate(zip(grid, masks)):
-        # only shifts that keep nearly all the rates over the IMU: a shift that
-        # keeps a few can match them by chance
-        if cover[k] < max(20, 0.9 * cover.max()):
-            continue
-        r = mean_gyro(o, m) - rate[m]
-        score[k] = np.mean(np.sum((r - np.median(r, axis=0)) ** 2, axis=1))
-    if not np.isfinite(score).any():
-        raise InputError("time offset: the IMU and the poses do not overlap within the search span")
-    o0 = grid[int(np.argmin(score))]
-
-    def cost(o: float, keep=None):
-        m = inside(o) if keep is None else inside(o) & keep
-        r = np.zeros_like(rate)
-        r[m] = mean_gyro(o, m) - rate[m]
-        r[m] -= np.median(r[m], axis=0)  # the gyro bias
-        return r, m
-
-    r, m = cost(o0)
-    e = np.linalg.norm(r, axis=1)
-    keep = m & (e < max(5 * np.median(e[m]), 1e-6))
-    fine = o0 + np.arange(-2 * step_s, 2 * step_s + 1e-9, step_s / 5)
-    c = np.array([np.sum(cost(o, keep)[0] ** 2) for o in fine])
-    k = int(np.clip(np.argmin(c), 1, len(fine) - 2))
-    a, b, cc = c[k - 1], c[k], c[k + 1]
-    h = fine[1] - fine[0]
-    den = a - 2 * b + cc
-    o = fine[k] + (0.5 * h * (a - cc) / den if den > 0 else 0.0)
-    r, m = cost(o, keep)
-    n = int(m.sum())
-    sigma2 = np.sum(r ** 2) / max(3 * n - 4, 1)
-    # the residual's derivative in o: (gyro(t_b + o) - gyro(t_a + o)) / span
-    ga = np.stack([np.interp(t_a[m] + o, t_gyro, gyro[:, j]) for j in range(3)], axis=1)
-    gb = np.stack([np.interp(t_b[m] + o, t_gyro, gyro[:, j]) for j in range(3)], axis=1)
-    J = (gb - ga) / span[m]
-    std = float(np.sqrt(sigma2 / max(np.sum(J ** 2), 1e-12)))
-    return OffsetEstimate(float(o), std, n, float(np.sqrt(sigma2)))
-
-
-def gyro_attitude(t_gyro: np.ndarray, gyro: np.ndarray, bias: np.ndarray):
-    """The gyro integrated from its first sample (bias removed): a function of
-    times (on the gyro's clock, inside its span) giving (n,3,3) rotations of
-    the gyro frame at those times relative to its first sample. Its ``span``
-    attribute is (first, last) sample time. Integrate once and time every
-    pose source against it."""
-    w = gyro - bias
-    h = np.diff(t_gyro)
-    steps = Rotation.from_rotvec(0.5 * (w[1:] + w[:-1]) * h[:, None]).as_matrix()
-    R = np.empty((len(t_gyro), 3, 3))
-    R[0] = np.eye(3)
-    for k in range(len(h)):  # a product in time order: no vectorised form
-        R[k + 1] = R[k] @ steps[k]
-
-    def at(t: np.ndarray) -> np.ndarray:
-        k = np.clip(np.searchsorted(t_gyro, t, side="right") - 1, 0, len(h) - 1)
-        part = Rotation.from_rotvec(0.5 * (w[k] + w[k + 1]) * (t - t_gyro[k])[:, None]).as_matrix()
-        return R[k] @ part
-    at.span = (float(t_gyro[0]), float(t_gyro[-1]))
-    return at
-
-
-def attitude_time_offset(attitude, t_pose: np.ndarray, R_world_gyro: np.ndarray, rot_var: np.ndarray, guess: float, span_s: float = 0.01,
-                         step_s: float = 0.001, window_s: float = 2.0) -> OffsetEstimate | None:
-    """Refine a pose source's time offset o (gyro time = pose time + o) against
-    the gyro's integrated attitude, with every pose rather than rates.
-
-    Rates difference pairs of rotations and need two or more markers to be
-    quiet enough; the attitude uses each pose once. Within a window of
-    ``window_s`` the poses' rotation (``R_world_gyro``, the gyro frame in the
-    world) times the integrated gyro's inverse is one constant rotation when o
-    is right; a wrong o leaves a residual of about omega * error that the
-    constant cannot absorb. o minimises the residuals weighted by the poses'
-    rotation variances (``rot_var``, rad^2), poses whose residual is far out
-    left out, over ``guess`` +- ``span_s``; a parabola and the curvature give
-    the value and its standard deviation. The gyro's clock alone times it, so
-    it does not lean on any other camera. ``attitude`` is ``gyro_attitude``'s
-    function. None with fewer than 30 poses."""
-    at = attitude
-    lo, hi = at.span[0] + span_s + 0.05, at.span[1] - span_s - 0.05
-    m = (t_pose + guess > lo) & (t_pose + guess < hi)
-    win = np.floor((t_pose - t_pose[0]) / window_s).astype(int)
-    m &= np.bincount(win, weights=m, minlength=win.max() + 1)[win] >= 3  # a window fits a rotation: 3 poses at least
-    if m.sum() < 30:
-        return None
-    tp, Rp, wt, wi = t_pose[m], R_world_gyro[m], 1.0 / rot_var[m], win[m]
-
-    def residuals(o: float) -> np.ndarray:
-        A = Rp @ np.swapaxes(at(tp + o), 1, 2)  # constant within a window when o is right
-        e = np.empty((len(tp), 3))
-        for w in np.unique(wi):
-            j = wi == w
-            U, _, Vt = np.linalg.svd(np.einsum("n,nij->ij", wt[j], A[j]))
-            R0 = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt  # the weighted chordal mean
-            e[j] = so3_log(np.einsum("ji,njk->nik", R0, A[j]))
-        return e
-
-    e0 = np.sum(residuals(guess) ** 2, axis=1) * wt
-    keep = e0 < 16 * np.median(e0)  # 4 robust sigmas: flipped or blurred poses out
-    grid = guess + np.arange(-span_s, span_s + step_s / 2, step_s)
-    cost = np.array([np.sum(np.sum(residuals(o)[keep] ** 2, axis=1) * wt[keep]) for o in grid])
-    k = int(np.clip(np.argmin(cost), 1, len(grid) - 2))
-    a, b, c = cost[k - 1], cost[k], cost[k + 1]
-    den = a - 2 * b + c
-    if den <= 0:
-        return None
-    o = grid[k] + 0.5 * step_s * (a - c) / den
-    n = int(keep.sum())
-    # cost ~ chi2: scaled by its value per degree of freedom, var(o) = 2 / cost''
-    scale = b / max(3 * n - 3 * len(np.unique(wi[keep])) - 1, 1)
-    std = float(np.sqrt(2 * scale / (den / step_s ** 2)))
-    return OffsetEstimate(float(o), std, n, float(np.sqrt(np.median(e0[keep] / wt[keep]))))
-
-
-def storage_clock_offset(t_onboard: np.ndarray, t_cam_storage: np.ndarray, t_pose: np.ndarray, p_pose: np.ndarray,
-                         R_pose: np.ndarray, span: tuple[float, float], step_s: float = 0.002,
-                         min_views: int = 30) -> OffsetEstimate | None:
-    """An external camera's clock offset o (session = camera time + o) without the
-    IMU: the static storage marker, placed in the world through that camera's
-    pose of the on-board camera at session time t - o and the on-board camera's
-    view of the marker at t, must stay in one place. o minimises the spread of
-    those world positions (median distance to their median; then a parabola
-    and a Gauss-Newton standard deviation). None when fewer than ``min_views``
-    on-board views of the marker fall where the camera has consecutive poses."""
-    from scipy.spatial.transform import Slerp
-
-    slerp = Slerp(t_pose, Rotation.from_matrix(R_pose))
-    dt_pose = np.diff(t_pose)
-    gap_ok = dt_pose < 1.6 * np.median(dt_pose)
-
-    def world(o: float):
-        tau = t_onboard - o
-        ok = (tau > t_pose[0]) & (tau < t_pose[-1])
-        k = np.clip(np.searchsorted(t_pose, tau), 1, len(t_pose) - 1)
-        ok &= gap_ok[k - 1]  # between two consecutive poses only
-        P = np.stack([np.interp(tau[ok], t_pose, p_pose[:, j]) for j in range(3)], axis=1)
-        return P + np.einsum("nij,nj->ni", slerp(tau[ok]).as_matrix(), t_cam_storage[ok]), ok
-
-    grid = np.arange(span[0], span[1] + step_s / 2, step_s)
-    cost = np.full(len(grid), np.inf)
-    for k, o in enumerate(grid):
-        sw, ok = world(o)
-        if ok.sum() >= min_views:
-            cost[k] = np.median(np.linalg.norm(sw - np.median(sw, axis=0), axis=1))
-    if not np.isfinite(cost).any():
-        return None
-    k = int(np.clip(np.argmin(cost), 1, len(grid) - 2))
-    a, b, c = cost[k - 1], cost[k], cost[k + 1]
-    den = a - 2 * b + c
-    o = grid[k] + (0.5 * step_s * (a - c) / den if den > 0 and np.isfinite(a + c) else 0.0)
-    sw, ok = world(o)
-    r = sw - np.median(sw, axis=0)
-    inl = np.linalg.norm(r, axis=1) < 3 * np.median(np.linalg.norm(r, axis=1))
-    h = 1e-3
-    sw_h, ok_h = world(o + h)
-    # the derivative of each world position in o, on the views present at both shifts
-    _, io, ih = np.intersect1d(np.flatnonzero(ok), np.flatnonzero(ok_h), return_indices=True)
-    J = (sw_h[ih] - sw[io]) / h
-    keep = inl[io]
-    n = int(keep.sum())
-    sigma2 = np.sum(r[io][keep] ** 2) / max(3 * n - 4, 1)
-    std = float(np.sqrt(sigma2 / max(np.sum(J[keep] ** 2), 1e-12)))
-    return OffsetEstimate(float(o), std, n, float(np.sqrt(sigma2)))
 
 
 # -- pre-integration ------------------------------------------------------------------
@@ -600,10 +392,11 @@ def _chol_solve(A, B):
 @njit(cache=True)
 def _eskf_forward(times, kind, dts, dR, dv, dp, dR_dbg, dv_dba, dv_dbg, dp_dba, dp_dbg, pcov,
                   mp, mR, mcov, R_ic, t_ic, x0, R0, P0, qba, qbg, gate, gate_reset,
-                  Xpost, Rpost, Ppost, Xprior, Rprior, since):
+                  Xpost, Rpost, Ppost, Xprior, Rprior, since, nis):
     """The filter over the events; kind[k] >= 0 is a pose measurement's index.
     Fills the posteriors, the prior nominal states (index k + 1 is event k; 0
-    the initial state) and the time since the last update; returns (accepted,
+    the initial state), the time since the last update and each pose's
+    normalised innovation squared (NaN at queries); returns (accepted,
     rejected). The prior covariances are not kept: the smoother recomputes
     them, which costs less than the memory."""
     E = len(times)
@@ -635,7 +428,8 @@ def _eskf_forward(times, kind, dts, dR, dv, dp, dR_dbg, dv_dba, dv_dbg, dp_dba, 
             S[0:3, :] = PHt[0:3, :] - Lx @ np.ascontiguousarray(PHt[6:9, :])
             S[3:6, :] = PHt[6:9, :]
             S_inv = np.linalg.inv(S + mcov[j])
-            if r @ S_inv @ r <= gate or run >= gate_reset:
+            nis[k] = r @ S_inv @ r
+            if nis[k] <= gate or run >= gate_reset:
                 K = PHt @ S_inv
                 dx = K @ r
                 x = x.copy()
@@ -753,9 +547,12 @@ def _fuse(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_ca
     Xs, Rs, Ps = np.empty((n, 15)), np.empty((n, 3, 3)), np.empty((n, 18, 18))
     Xpr, Rpr = np.empty((n, 15)), np.empty((n, 3, 3))
     since = np.full(n - 1, np.inf)
+    nis_ev = np.full(n - 1, np.nan)
     accepted, rejected = _eskf_forward(
         times, kind, *pre_args, f64(meas.p, float), f64(meas.R, float), f64(meas.cov, float), R_ic, t_ic, x0, R0, P0,
-        qba, qbg, float(o.gate_chi2), int(o.gate_reset), Xs, Rs, Ps, Xpr, Rpr, since)
+        qba, qbg, float(o.gate_chi2), int(o.gate_reset), Xs, Rs, Ps, Xpr, Rpr, since, nis_ev)
+    nis = np.full(len(meas.t), np.nan)  # per measurement; NaN outside the IMU's span
+    nis[kind[kind >= 0]] = nis_ev[kind >= 0]
     if options.smooth:
         _rts_backward(Xs, Rs, Ps, Xpr, Rpr, *pre_args, qba, qbg)
     snc = since[s - 1]
@@ -772,7 +569,7 @@ def _fuse(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_ca
     rstd = np.degrees(np.sqrt(np.linalg.eigvalsh(Pq[:, TH, TH])[:, -1]))
     last = 1 if options.smooth else len(Xs) - 1  # smoothed: the start knows everything; filtered: the end
     return FusedTrajectory(np.asarray(t_query, float), out_p, out_R, Xs[s, 6:9], Xs[s, 9:12], Xs[last, 12:15].copy(),
-                           np.sqrt(np.diag(Ps[last])[G_]), pstd, rstd, snc, int(accepted), int(rejected))
+                           np.sqrt(np.diag(Ps[last])[G_]), pstd, rstd, snc, int(accepted), int(rejected), nis)
 
 
 def interpolate_markers(meas: PoseMeasurements, t_query: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -30,6 +30,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import formats
+from .clocksync import relative_clock_offset
 from .config import Session, load_session
 from .detection import MarkerJob, detect_markers
 from .errors import InputError
@@ -63,6 +64,8 @@ class PoseEstimate:
     n_points: int
     J: np.ndarray  # (2 n_points, 6) d pixels / d [position, rotation] in the external camera frame
     ambiguous: bool
+    #: an ambiguous single marker's other IPPE solution (T_cam_oc), for track to choose against the IMU
+    T_alt: np.ndarray | None = None
 
 
 def _faces_camera(T_cam_oc: np.ndarray, layout: Layout, ids) -> bool:
@@ -107,7 +110,7 @@ def multi_marker_pose(corners_px: dict[int, np.ndarray], layout: Layout, camera,
         good = [(T, e) for T, e in good if _faces_camera(T, layout, ids)]
         if len(good) > 1 and good[1][1] < ambiguity_ratio * max(good[0][1], 1e-9):
             ambiguous = True
-        cands = [T for T, _ in good[:1]]
+        cands = [T for T, _ in good[:2]]
     else:
         ok, rv, tv = cv2.solvePnP(X, xy, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
         if ok:
@@ -120,7 +123,8 @@ def multi_marker_pose(corners_px: dict[int, np.ndarray], layout: Layout, camera,
     T = cands[0]
     px, _ = camera.project(X @ T[:3, :3].T + T[:3, 3])
     r2 = np.sum((px - uv) ** 2, axis=1)
-    return PoseEstimate(T, len(ids), float(np.sqrt(r2.mean())), float(r2.sum()), len(uv), _jacobian(camera, T, X), ambiguous)
+    return PoseEstimate(T, len(ids), float(np.sqrt(r2.mean())), float(r2.sum()), len(uv), _jacobian(camera, T, X), ambiguous,
+                        cands[1] if ambiguous and len(cands) > 1 else None)
 
 
 #: a frame whose residual the camera's corner noise explains less than 1 time
@@ -227,7 +231,8 @@ def localize_frames(session: Session, rig: dict[str, np.ndarray], progress: Prog
                 continue
             T, cov = world_pose(e, rig[name], sigma)
             out.append({"frame": i, "t": float(t), "T": T, "cov": cov, "n_markers": e.n_markers, "rms_px": e.rms_px,
-                        "ambiguous": e.ambiguous, "corners": {k: v["corners"] for k, v in d.tag_dicts[i].items()}})
+                        "ambiguous": e.ambiguous, "corners": {k: v["corners"] for k, v in d.tag_dicts[i].items()},
+                        "T_alt": None if e.T_alt is None else rig[name] @ e.T_alt})
         rows[name] = out
     return LocalizeResult(rows, sigmas, detections)
 
@@ -302,24 +307,3 @@ def shared_body_views(session: Session, rig: dict[str, np.ndarray], progress: Pr
                                       np.concatenate([layout.corners[k] for k in ids]), rows0[a]["T"]))
             instant += 1
     return views, res.detections
-
-
-def relative_clock_offset(t0: np.ndarray, p0: np.ndarray, t1: np.ndarray, p1: np.ndarray, span_s: float = 2.0) -> float | None:
-    """Offset o such that camera 1 at time t sees what camera 0 sees at t + o:
-    the shift minimising the median distance between the two trajectories,
-    searched over +-``span_s`` at 1 ms."""
-    best, best_off = np.inf, None
-    for coarse in (np.arange(-span_s, span_s, 0.01), None):
-        grid = coarse if coarse is not None else best_off + np.arange(-0.015, 0.015, 0.001)
-        for o in grid:
-            ts = t1 + o
-            m = (ts > t0[0]) & (ts < t0[-1])
-            if m.sum() < 10:
-                continue
-            q = np.stack([np.interp(ts[m], t0, p0[:, k]) for k in range(3)], axis=1)
-            d = float(np.median(np.linalg.norm(q - p1[m], axis=1)))
-            if d < best:
-                best, best_off = d, float(o)
-        if best_off is None:
-            return None
-    return best_off

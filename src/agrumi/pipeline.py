@@ -76,19 +76,20 @@ def run_demo(
         result.rig_errors, result.localize_errors = _trajectory_errors(session, rig.rig, loc)
     from .track import (
         METHODS,
-        clock_offsets,
         load_track_inputs,
+        task_verdicts,
+        timed_inputs,
         track_with,
         write_track_outputs,
     )
 
     # every method on the same inputs and clock offsets; the default one's files are written
-    inputs = load_track_inputs(out)
-    offsets = clock_offsets(inputs)
+    inputs, offsets = timed_inputs(load_track_inputs(out))
     for k, method in enumerate(METHODS):
         progress("track", k, len(METHODS))
         tr = track_with(inputs, offsets, method)
         if method == "smoother":
+            tr.verdicts = task_verdicts(inputs, tr)
             tr.outputs = write_track_outputs(inputs.session, tr)
         if gt and gt.trajectory:
             result.track_errors[method] = track_errors(session, tr)

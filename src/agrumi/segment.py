@@ -20,6 +20,7 @@ import numpy as np
 from . import formats
 from .camera import canonical_to_pixels
 from .config import Session, load_session
+from .flow import gripper_box
 from .detection import Detections, MarkerJob, detect_markers
 from .errors import InputError
 from .progress import ProgressFn, no_progress
@@ -54,14 +55,19 @@ def mask_image(width: int, height: int, polygons: list) -> np.ndarray | None:
 
 
 def detect_video(session: Session, video: Path, ids: dict[int, float], label: str, progress: ProgressFn,
-                 fast: bool = True, workers: int | None = None) -> Detections:
+                 fast: bool = True, workers: int | None = None, rotation: bool = False) -> Detections:
     """UMI's tag_dict for every frame of an on-board video: the markers ``ids``
     ({id: size}) and their poses. ``fast`` tracks them (``markers.TrackingDetector``);
-    ``fast=False`` searches every whole frame at full resolution, as UMI does."""
+    ``fast=False`` searches every whole frame at full resolution, as UMI does.
+    ``rotation``: the camera's frame-to-frame rotation too (``flow``), which
+    times the IMU against the video (``clocksync``)."""
     with VideoReader(video) as r:
         cam = session.onboard_camera(r.width, r.height)
         mask = mask_image(r.width, r.height, session.config.onboard.mask_polygons)
-    job = MarkerJob(Path(video), session.config.gripper.dictionary, frozenset(ids), cam, dict(ids), mask, {} if fast else None)
+    th = session.config.thresholds
+    box = gripper_box(np.asarray(session.config.gripper.tcp_offset_m), th.max_gripper_width_m, th.max_fruit_size_m)
+    job = MarkerJob(Path(video), session.config.gripper.dictionary, frozenset(ids), cam, dict(ids), mask, {} if fast else None,
+                    rotation=rotation, fixed_box=box)
     return detect_markers([job], label, progress, workers)[0]
 
 
@@ -125,7 +131,7 @@ def run_segment(session_path: str | Path, clips: bool = False, suggest: bool = F
     cfg = session.config
     g = cfg.gripper
     ids = {g.left_finger.id: g.left_finger.size_m, g.right_finger.id: g.right_finger.size_m, cfg.storage_marker.id: cfg.storage_marker.size_m}
-    d = detect_video(session, session.path(cfg.onboard.video), ids, "segment: detect", progress)
+    d = detect_video(session, session.path(cfg.onboard.video), ids, "segment: detect", progress, rotation=True)
     found = {name: np.array([mid in t for t in d.tag_dicts]) for name, mid in
              (("left_finger", g.left_finger.id), ("right_finger", g.right_finger.id), ("storage", cfg.storage_marker.id))}
     if not (found["left_finger"].any() or found["right_finger"].any()):
@@ -161,6 +167,10 @@ def run_segment(session_path: str | Path, clips: bool = False, suggest: bool = F
     return result
 
 
+#: output/onboard_rotation.csv: the rotation from the previous frame (rad, camera frame)
+ONBOARD_ROTATION_COLUMNS = ("frame", "t", "rx", "ry", "rz", "n_tracks")
+
+
 def _task_json(t, found: dict[str, np.ndarray], fps: float) -> dict:
     sl = slice(t.start_frame, t.end_frame + 1)
     return {
@@ -177,7 +187,7 @@ def _task_json(t, found: dict[str, np.ndarray], fps: float) -> dict:
 def _write_outputs(out: Path, session: Session, d: Detections, raw, width, dist, found, result: SegmentResult) -> list[Path]:
     from . import __version__
 
-    paths = [out / "segments.json", out / "signals.csv", out / "tag_detection.pkl", out / "segments.png"]
+    paths = [out / "segments.json", out / "signals.csv", out / "tag_detection.pkl", out / "segments.png", out / "onboard_rotation.csv"]
     formats.write_json(paths[0], {
         "agrumi_version": __version__,
         "video": session.config.onboard.video,
@@ -193,6 +203,7 @@ def _write_outputs(out: Path, session: Session, d: Detections, raw, width, dist,
     from .plots import plot_segments
 
     plot_segments(paths[3], d.times, width, dist, result.tasks, result.thresholds)
+    formats.write_csv(paths[4], list(ONBOARD_ROTATION_COLUMNS), np.column_stack([np.arange(len(d.times)), d.times, d.rotations]))
     return paths
 
 

@@ -22,32 +22,35 @@ from scipy.spatial.transform import Rotation
 from . import formats
 from .config import ImuNoise, Session, load_session
 from .errors import InputError
+from .clocksync import (
+    MIN_RATE_FRAMES,
+    RATE_WINDOW_S,
+    CameraPoses,
+    ClockInputs,
+    OffsetEstimate,
+    body_rates,
+    estimate_time_offset,
+    gyro_attitude,
+    measurements,
+    rate_lag,
+    refine_offset,
+    smoothed_gyro_bias,
+)
+from .clocksync import clock_offsets as _clock_offsets
 from .fusion import (
     FusionOptions,
     ImuSamples,
     NoiseModel,
-    OffsetEstimate,
     PoseMeasurements,
-    attitude_time_offset,
-    body_rates,
     check_imu,
-    estimate_time_offset,
     fuse,
-    gyro_attitude,
     interpolate_markers,
-    storage_clock_offset,
 )
 from .fusion_rl import fuse_rl
 from .progress import ProgressFn, no_progress
 from .video import VideoReader
 
 METHODS = ("smoother", "eskf", "rl", "markers")
-#: rates from rotations this long apart average the pose noise down (s)
-RATE_WINDOW_S = 0.1
-#: an IMU offset estimate worse than this is not trusted over session.yaml's (s)
-MAX_IMU_OFFSET_STD_S = 0.01
-#: frames with two or more body markers a camera needs for its clock offset
-MIN_RATE_FRAMES = 40
 
 
 @dataclass
@@ -69,17 +72,13 @@ class TrackResult:
     outputs: list[Path] = field(default_factory=list)
     #: with --refine-rig: {camera: {"T_correction", "rms_before_m", "rms_after_m", "n"}}
     rig_corrections: dict | None = None
-
-
-@dataclass(frozen=True)
-class CameraPoses:
-    """One external camera's usable poses of the on-board camera, on its own clock."""
-
-    t: np.ndarray
-    p: np.ndarray
-    R: np.ndarray
-    cov: np.ndarray
-    n_markers: np.ndarray
+    #: the pose measurements' session times, and per pose its innovation and residual (chi-square per dof)
+    meas_t: np.ndarray | None = None
+    meas_source: np.ndarray | None = None  # index into the sorted camera names
+    nis: np.ndarray | None = None
+    pose_chi2: np.ndarray | None = None
+    #: output/verdicts.json's content: {"session", "tasks": [...]}
+    verdicts: dict | None = None
 
 
 @dataclass
@@ -92,6 +91,23 @@ class TrackInputs:
     T_imu_cam: np.ndarray
     noise: NoiseModel
     frame_times: np.ndarray  # session clock, one per on-board frame
+    #: the on-board video's frame-to-frame rotation (N,3), from output/onboard_rotation.csv, or None
+    video_rotation: np.ndarray | None = None
+    #: per camera, its single-marker frames with two IPPE solutions (resolved after the clocks)
+    ambiguous: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class AmbiguousPoses:
+    """One camera's ambiguous single-marker frames, on its own clock: IPPE's two
+    solutions of the on-board camera's pose in the world, one covariance."""
+
+    t: np.ndarray
+    p: np.ndarray
+    R: np.ndarray
+    p_alt: np.ndarray
+    R_alt: np.ndarray
+    cov: np.ndarray
 
 
 def load_imu(session: Session, max_gap_s: float) -> ImuSamples:
@@ -113,6 +129,70 @@ def camera_poses(marker_poses: dict, cam: str) -> CameraPoses:
     return CameraPoses(d["t"][ok], p, R, d["cov"][ok], d["n_markers"][ok])
 
 
+def ambiguous_poses(marker_poses: dict, cam: str) -> AmbiguousPoses:
+    """A camera's ambiguous frames that have both solutions (marker_poses.csv's alt_* columns)."""
+    d = marker_poses[cam]
+    ok = (d["n_markers"] >= 1) & d["ambiguous"] & np.isfinite(d["x"]) & np.isfinite(d["alt_x"])
+
+    def pose(prefix: str):
+        q = np.stack([d[f"{prefix}qx"], d[f"{prefix}qy"], d[f"{prefix}qz"], d[f"{prefix}qw"]], axis=1)[ok]
+        R = Rotation.from_quat(q).as_matrix() if len(q) else np.zeros((0, 3, 3))
+        return np.stack([d[f"{prefix}x"], d[f"{prefix}y"], d[f"{prefix}z"]], axis=1)[ok], R
+
+    (p, R), (pa, Ra) = pose(""), pose("alt_")
+    return AmbiguousPoses(d["t"][ok], p, R, pa, Ra, d["cov"][ok])
+
+
+#: an ambiguous pose is resolved when the nearer solution is within this of
+#: the fused rotation (deg) and the other at least RESOLVE_RATIO times further
+RESOLVE_MAX_DEG, RESOLVE_RATIO = 8.0, 2.0
+
+
+def resolve_ambiguous(inputs: TrackInputs, offsets: dict) -> tuple[dict[str, CameraPoses], dict]:
+    """Each timed camera's ambiguous single-marker frames resolved against the
+    smoother's trajectory from the unambiguous poses and the IMU: the IPPE
+    solution whose rotation the trajectory confirms is added to the camera's
+    poses. A camera that sees one marker at a time (cam1 low at the wall's
+    foot: half its frames ambiguous) gets them back. Returns the cameras and
+    {camera: {"ambiguous", "resolved"}}."""
+    timed = {c for c, e in offsets["cameras"].items() if e.get("clock_offset_s") is not None}
+    amb = {c: a for c, a in inputs.ambiguous.items() if c in timed and len(a.t)}
+    if not amb:
+        return inputs.cameras, {}
+    imu = inputs.imu
+    on_session = ImuSamples(imu.t - offsets["imu"]["time_offset_s"], imu.gyro, imu.accel)
+    meas = measurements(inputs.cameras, offsets)
+    tq = np.concatenate([a.t + offsets["cameras"][c]["clock_offset_s"] for c, a in amb.items()])
+    f = fuse(on_session, meas, tq, inputs.T_imu_cam, inputs.noise, FusionOptions(smooth=True))
+    out, stats, k = dict(inputs.cameras), {}, 0
+    for cam, a in amb.items():
+        Rf = f.R[k:k + len(a.t)]
+        k += len(a.t)
+        d1 = np.degrees(np.linalg.norm(Rotation.from_matrix(np.einsum("nji,njk->nik", Rf, a.R)).as_rotvec(), axis=1))
+        d2 = np.degrees(np.linalg.norm(Rotation.from_matrix(np.einsum("nji,njk->nik", Rf, a.R_alt)).as_rotvec(), axis=1))
+        first = d1 <= d2
+        near, far = np.minimum(d1, d2), np.maximum(d1, d2)
+        take = (near < RESOLVE_MAX_DEG) & (far > RESOLVE_RATIO * near)
+        c = inputs.cameras[cam]
+        p = np.where(first[:, None], a.p, a.p_alt)[take]
+        R = np.where(first[:, None, None], a.R, a.R_alt)[take]
+        t = np.concatenate([c.t, a.t[take]])
+        o = np.argsort(t, kind="stable")
+        out[cam] = CameraPoses(t[o], np.concatenate([c.p, p])[o], np.concatenate([c.R, R])[o],
+                               np.concatenate([c.cov, a.cov[take]])[o], np.concatenate([c.n_markers, np.ones(int(take.sum()), int)])[o])
+        stats[cam] = {"ambiguous": int(len(a.t)), "resolved": int(take.sum())}
+    return out, stats
+
+
+def timed_inputs(inputs: TrackInputs) -> tuple[TrackInputs, dict]:
+    """The clock offsets (``clock_offsets``), then the ambiguous poses resolved
+    with them: the inputs every method fuses, and the offsets."""
+    offsets = clock_offsets(inputs)
+    cameras, stats = resolve_ambiguous(inputs, offsets)
+    offsets = {**offsets, "ambiguous_poses": stats}
+    return dataclasses.replace(inputs, cameras=cameras), offsets
+
+
 def load_track_inputs(session_path: str | Path, max_imu_gap_s: float = 0.1) -> TrackInputs:
     session = load_session(session_path)
     mp_path = session.output / "marker_poses.csv"
@@ -126,12 +206,20 @@ def load_track_inputs(session_path: str | Path, max_imu_gap_s: float = 0.1) -> T
     return TrackInputs(session, load_imu(session, max_imu_gap_s), {c: camera_poses(marker_poses, c) for c in sorted(marker_poses)},
                        imu_cfg.T_imu_cam.as_matrix(),
                        NoiseModel(nz.gyro_noise_density, nz.accel_noise_density, nz.gyro_random_walk, nz.accel_random_walk),
-                       frame_times)
+                       frame_times, video_rotation(session, len(frame_times)),
+                       {c: ambiguous_poses(marker_poses, c) for c in sorted(marker_poses)})
 
 
-def _rate_lag(t: np.ndarray) -> tuple[int, float]:
-    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
-    return max(1, int(round(RATE_WINDOW_S / dt))), dt
+def video_rotation(session: Session, n_frames: int) -> np.ndarray | None:
+    """``output/onboard_rotation.csv`` (from ``agrumi segment``) as (N,3), or
+    None when segment has not written it or it is for another video."""
+    path = session.output / "onboard_rotation.csv"
+    if not path.is_file():
+        return None
+    d = formats.read_csv(path, ["frame", "rx", "ry", "rz"])
+    if len(d["frame"]) != n_frames:
+        return None
+    return np.stack([d["rx"], d["ry"], d["rz"]], axis=1)
 
 
 def storage_views(session: Session) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -152,127 +240,7 @@ def storage_views(session: Session) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return np.asarray(t), np.asarray(R).reshape(-1, 3, 3), np.asarray(x).reshape(-1, 3)
 
 
-def _combine(estimates: list[tuple[float, float, str]]) -> tuple[float, float, str]:
-    w = np.array([1 / s ** 2 for _, s, _ in estimates])
-    o = float(np.sum(w * [e[0] for e in estimates]) / w.sum())
-    return o, float(1 / np.sqrt(w.sum())), "; ".join(f"{how}: {e * 1e3:.1f} +- {sd * 1e3:.1f} ms" for e, sd, how in estimates)
-
-
-def estimate_offsets(inputs: TrackInputs, span_s: float = 10.0) -> dict:
-    """All clock offsets (the ``time_offsets.json`` layout, gravity aside).
-
-    Each external camera's rotation against the gyro gives its clock relative
-    to the IMU's (d = o_cam + o_imu) precisely. The IMU's own offset needs the
-    on-board video, which holds the session clock: the storage marker's
-    rotation against the gyro gives it directly, and for each camera that sees
-    the gripper while the on-board camera sees the storage marker, the
-    marker's fixed place gives o_cam, so o_imu = d - o_cam. These are combined
-    by their inverse variances; with none, session.yaml's value stands."""
-    session, imu = inputs.session, inputs.imu
-    nominal = session.config.onboard.imu.time_offset_s
-    R_ic = inputs.T_imu_cam[:3, :3]
-    rel, dropped, multi = {}, {}, {}
-    for cam, c in inputs.cameras.items():
-        m = c.n_markers >= 2  # single-marker rotations are too noisy for rates
-        if m.sum() < MIN_RATE_FRAMES:
-            # too few views to time this camera: its poses are left out, not trusted at a guessed time
-            dropped[cam] = (f"only {int(m.sum())} frames with two or more body markers; {MIN_RATE_FRAMES} are "
-                            "needed to find its clock offset, so its poses are not used")
-            continue
-        multi[cam] = m
-        lag, dt = _rate_lag(c.t[m])
-        ta, tb, w = body_rates(c.t[m], c.R[m], 1.5 * dt, lag)
-        rel[cam] = estimate_time_offset(imu.t, imu.gyro, ta, tb, w @ R_ic.T, span_s=span_s)  # IMU time - camera time
-    if not rel:
-        raise InputError(f"{session.output / 'marker_poses.csv'}: no camera can be timed against the IMU: "
-                         + "; ".join(f"{c}: {why}" for c, why in dropped.items()))
-    sources = []
-    views = storage_views(session)
-    if views is not None and len(views[0]) >= MIN_RATE_FRAMES:
-        ts, R_sc, x_cs = views
-        lag, dt = _rate_lag(ts)
-        ta, tb, w = body_rates(ts, R_sc, 1.5 * dt, lag)
-        e = estimate_time_offset(imu.t, imu.gyro, ta, tb, w @ R_ic.T)
-        if e.std_s < MAX_IMU_OFFSET_STD_S:
-            sources.append((e.offset_s, e.std_s, "storage marker rotation vs gyro"))
-        for cam, d in rel.items():
-            c, m = inputs.cameras[cam], multi[cam]
-            guess = d.offset_s - nominal  # o_cam is near this: search +-0.2 s around it
-            oc = storage_clock_offset(ts, x_cs, c.t[m], c.p[m], c.R[m], (guess - 0.2, guess + 0.2))
-            if oc is not None and oc.std_s < MAX_IMU_OFFSET_STD_S:
-                sources.append((d.offset_s - oc.offset_s, float(np.hypot(d.std_s, oc.std_s)), f"storage marker's place seen by {cam}"))
-    if sources:
-        o_imu, std, how = _combine(sources)
-    else:
-        o_imu, std, how = nominal, None, "session.yaml's value (no usable storage-marker views: run 'agrumi segment' first)"
-    offsets = {"imu": {"time_offset_s": o_imu, "std_s": std, "nominal_s": nominal, "method": how}, "cameras": {}}
-    for cam, why in dropped.items():
-        offsets["cameras"][cam] = {"clock_offset_s": None, "std_s": None, "dropped": why}
-    for cam, d in rel.items():
-        sd = float(np.hypot(d.std_s, std)) if std is not None else None
-        offsets["cameras"][cam] = {"clock_offset_s": d.offset_s - o_imu, "std_s": sd, "relative_to_imu_s": d.offset_s,
-                                   "relative_std_s": d.std_s, "n_rates": d.n, "rms_rad_s": d.rms_rad_s}
-    return offsets
-
-
-#: the attitude refinement searches this far around the rates' estimate, at least (s)
-REFINE_SPAN_S = 0.01
-#: and the integrated gyro is compared with the poses over windows this long (s)
-REFINE_WINDOW_S = 4.0
-
-
-def smoothed_gyro_bias(imu: ImuSamples, meas: PoseMeasurements, T_imu_body: np.ndarray, noise: NoiseModel) -> np.ndarray:
-    """The smoother's gyro bias at every IMU sample (IMU and poses on one clock).
-    It follows the bias's drift, where the rates give one constant, and poses a
-    few ms off in time hardly move it: their error, about omega times the
-    shift, averages out."""
-    f = fuse(imu, meas, meas.t, T_imu_body, noise, FusionOptions(smooth=True))
-    return np.stack([np.interp(imu.t, meas.t, f.bias_gyro[:, j]) for j in range(3)], axis=1)
-
-
-def refine_offset(attitude, t: np.ndarray, R: np.ndarray, cov: np.ndarray, R_imu_body: np.ndarray,
-                  rates: OffsetEstimate) -> OffsetEstimate:
-    """The rates' offset (IMU time - pose time) refined against the gyro's
-    integrated attitude with every pose (``fusion.attitude_time_offset``); the
-    rates' estimate stands when the refinement has too few poses or no
-    minimum inside its span."""
-    span = float(np.clip(3 * rates.std_s, REFINE_SPAN_S, 0.05))
-    rot_var = np.trace(cov[:, 3:6, 3:6], axis1=1, axis2=2) / 3
-    a = attitude_time_offset(attitude, t, R @ R_imu_body.T, rot_var, rates.offset_s, span_s=span,
-                             window_s=REFINE_WINDOW_S)
-    return rates if a is None else a
-
-
-def refine_offsets(inputs: TrackInputs, offsets: dict) -> dict:
-    """Each timed camera's offset refined against the gyro's attitude, with the
-    smoother's gyro bias from a first pass on the rates' offsets. On the
-    occlusion preset cam1, with few two-marker frames for rates, goes from
-    2.3 ms off to 0.2 ms off (docs/benchmarks.md)."""
-    imu, o_imu = inputs.imu, offsets["imu"]["time_offset_s"]
-    R_ic = inputs.T_imu_cam[:3, :3]
-    on_session = ImuSamples(imu.t - o_imu, imu.gyro, imu.accel)
-    bias = smoothed_gyro_bias(on_session, measurements(inputs.cameras, offsets), inputs.T_imu_cam, inputs.noise)
-    attitude = gyro_attitude(imu.t, imu.gyro, bias)  # once, for every camera
-    out = {"imu": offsets["imu"], "cameras": {}}
-    for cam, e in offsets["cameras"].items():
-        if e.get("clock_offset_s") is None:
-            out["cameras"][cam] = e
-            continue
-        c = inputs.cameras[cam]
-        rates = OffsetEstimate(e["relative_to_imu_s"], e["relative_std_s"], e["n_rates"], e["rms_rad_s"])
-        a = refine_offset(attitude, c.t, c.R, c.cov, R_ic, rates)
-        sd = offsets["imu"]["std_s"]
-        out["cameras"][cam] = {
-            "clock_offset_s": a.offset_s - o_imu, "std_s": float(np.hypot(a.std_s, sd)) if sd is not None else None,
-            "relative_to_imu_s": a.offset_s, "relative_std_s": a.std_s,
-            "method": "gyro attitude" if a is not rates else "rates (the attitude refinement found no minimum)",
-            "n_poses": a.n if a is not rates else None,
-            "rates": {"relative_to_imu_s": e["relative_to_imu_s"], "relative_std_s": e["relative_std_s"],
-                      "n_rates": e["n_rates"], "rms_rad_s": e["rms_rad_s"]}}
-    return out
-
-
-def refine_extrinsics(inputs: TrackInputs, offsets: dict) -> dict[str, dict]:
+def refine_extrinsics(inputs: TrackInputs, offsets: dict, only: list[str] | None = None) -> dict[str, dict]:
     """Each external camera's pose in the world re-estimated from the fused
     trajectory of the others: the IMU makes the rig self-calibrating.
 
@@ -293,6 +261,8 @@ def refine_extrinsics(inputs: TrackInputs, offsets: dict) -> dict[str, dict]:
     on_session = ImuSamples(imu.t - offsets["imu"]["time_offset_s"], imu.gyro, imu.accel)
     out = {}
     for cam in timed[1:]:
+        if only is not None and cam not in only:
+            continue
         others = {c: inputs.cameras[c] for c in timed if c != cam}
         meas = measurements(others, offsets)
         c = inputs.cameras[cam]
@@ -329,22 +299,23 @@ def apply_extrinsics(cameras: dict[str, CameraPoses], corrections: dict[str, dic
     return out
 
 
+def clock_inputs(inputs: TrackInputs) -> ClockInputs:
+    n = len(inputs.frame_times)
+    video = (inputs.frame_times, inputs.video_rotation) if inputs.video_rotation is not None else None
+    position_only = {}
+    for cam, a in inputs.ambiguous.items():
+        cov = np.zeros_like(a.cov)
+        cov[:, :3, :3] = a.cov[:, :3, :3]
+        cov[:, 3:, 3:] = np.eye(3)  # a rotation of 1 rad std: the measurement is its position
+        position_only[cam] = CameraPoses(a.t, a.p, a.R, cov, np.ones(len(a.t), int))
+    return ClockInputs(inputs.imu, inputs.cameras, inputs.T_imu_cam, inputs.noise,
+                       inputs.session.config.onboard.imu.time_offset_s, video if n else None, storage_views(inputs.session),
+                       position_only)
+
+
 def clock_offsets(inputs: TrackInputs) -> dict:
-    """Every clock offset: the rates' and storage marker's estimates, then each
-    camera refined against the gyro's attitude."""
-    return refine_offsets(inputs, estimate_offsets(inputs))
-
-
-def measurements(cameras: dict[str, CameraPoses], offsets: dict) -> PoseMeasurements:
-    """Every timed camera's poses on the session clock, in time order."""
-    parts = []
-    for k, (cam, c) in enumerate(sorted(cameras.items())):
-        off = offsets["cameras"].get(cam, {}).get("clock_offset_s")
-        if off is not None:  # a camera that could not be timed is left out
-            parts.append((c.t + off, c.p, c.R, c.cov, np.full(len(c.t), k)))
-    t = np.concatenate([x[0] for x in parts])
-    o = np.argsort(t, kind="stable")
-    return PoseMeasurements(t[o], *(np.concatenate([x[i] for x in parts])[o] for i in range(1, 5)))
+    """Every clock offset (``clocksync.clock_offsets``) from a session's inputs."""
+    return _clock_offsets(clock_inputs(inputs))
 
 
 @dataclass
@@ -361,6 +332,19 @@ class Fused:
     imu_bias: dict | None = None
     accepted: int = 0
     rejected: int = 0
+    #: (M,) per pose measurement: its forward innovation and its residual
+    #: against the output trajectory, each chi-square per dof (filters only)
+    nis: np.ndarray | None = None
+    pose_chi2: np.ndarray | None = None
+
+
+def pose_residual_chi2(meas: PoseMeasurements, p: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """(M,) each pose's residual against a trajectory at its instant (p (M,3), R
+    (M,3,3)), normalised by the pose's covariance, per degree of freedom."""
+    from .fusion import so3_log
+
+    r = np.concatenate([meas.p - p, so3_log(np.einsum("nij,nkj->nik", meas.R, R))], axis=1)
+    return np.einsum("ni,nij,nj->n", r, np.linalg.inv(meas.cov), r) / 6
 
 
 def fuse_with(method: str, imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_body: np.ndarray,
@@ -376,9 +360,11 @@ def fuse_with(method: str, imu: ImuSamples, meas: PoseMeasurements, t_query: np.
         f = fuse_rl(imu, meas, t_query, T_imu_body, noise)
         # no bias states, and the first gravity estimate stays fixed: no uncertainty to report
         return Fused(f.p, f.R, f.pos_std, f.rot_std_deg, f.since_update, f.gravity, None, None, f.accepted, f.rejected)
-    f = fuse(imu, meas, t_query, T_imu_body, noise, FusionOptions(smooth=method == "smoother"))
-    bias = {"gyro_rad_s": np.median(f.bias_gyro, axis=0).tolist(), "accel_m_s2": np.median(f.bias_accel, axis=0).tolist()}
-    return Fused(f.p, f.R, f.pos_std, f.rot_std_deg, f.since_update, f.gravity, f.gravity_std, bias, f.accepted, f.rejected)
+    # the pose instants too, for each pose's residual against the result
+    f = fuse(imu, meas, np.concatenate([t_query, meas.t]), T_imu_body, noise, FusionOptions(smooth=method == "smoother"))
+    bias = {"gyro_rad_s": np.median(f.bias_gyro[:n], axis=0).tolist(), "accel_m_s2": np.median(f.bias_accel[:n], axis=0).tolist()}
+    return Fused(f.p[:n], f.R[:n], f.pos_std[:n], f.rot_std_deg[:n], f.since_update[:n], f.gravity, f.gravity_std, bias,
+                 f.accepted, f.rejected, f.nis / 6, pose_residual_chi2(meas, f.p[n:], f.R[n:]))
 
 
 def track_with(inputs: TrackInputs, offsets: dict, method: str) -> TrackResult:
@@ -393,7 +379,8 @@ def track_with(inputs: TrackInputs, offsets: dict, method: str) -> TrackResult:
     T = np.tile(np.eye(4), (len(t), 1, 1))
     T[:, :3, 3], T[:, :3, :3] = f.p, f.R
     return TrackResult(method, t, T, f.pos_std, f.rot_std_deg, f.since_update, lost, offsets,
-                       f.gravity, f.gravity_std, f.imu_bias, f.accepted, f.rejected)
+                       f.gravity, f.gravity_std, f.imu_bias, f.accepted, f.rejected,
+                       meas_t=meas.t, meas_source=meas.source, nis=f.nis, pose_chi2=f.pose_chi2)
 
 
 def run_track(session_path: str | Path, method: str = "smoother", progress: ProgressFn = no_progress,
@@ -405,21 +392,67 @@ def run_track(session_path: str | Path, method: str = "smoother", progress: Prog
     if method not in METHODS:
         raise InputError(f"--method: '{method}' is not one of {', '.join(METHODS)}")
     progress("track", 0, 3)
-    inputs = load_track_inputs(session_path, max_imu_gap_s)
-    offsets = clock_offsets(inputs)
+    inputs, offsets = timed_inputs(load_track_inputs(session_path, max_imu_gap_s))
     corrections = None
     if refine_rig:
         corrections = refine_extrinsics(inputs, offsets)
         inputs = dataclasses.replace(inputs, cameras=apply_extrinsics(inputs.cameras, corrections))
     progress("track", 1, 3)
     res = track_with(inputs, offsets, method)
+    if not refine_rig and res.pose_chi2 is not None:
+        inputs, res, corrections = check_rig(inputs, offsets, res)
     progress("track", 2, 3)
+    res.verdicts = task_verdicts(inputs, res)
     res.outputs = write_track_outputs(inputs.session, res)
     if corrections is not None:
         res.outputs.append(write_refined_rig(inputs.session, corrections))
         res.rig_corrections = corrections
     progress("track", 3, 3)
     return res
+
+
+#: a camera whose poses sit this far off the fused trajectory (median
+#: chi-square per dof; about 0.8 where the rig is right) disagrees with the rig
+RIG_DISAGREE_CHI2 = 3.0
+
+
+def camera_fit(res: TrackResult, cameras: list[str]) -> dict[str, float]:
+    """Each camera's median pose residual against the trajectory (chi-square per dof)."""
+    out = {}
+    for k, cam in enumerate(sorted(cameras)):
+        m = res.meas_source == k
+        if m.any():
+            out[cam] = float(np.median(res.pose_chi2[m]))
+    return out
+
+
+def check_rig(inputs: TrackInputs, offsets: dict, res: TrackResult) -> tuple[TrackInputs, TrackResult, dict | None]:
+    """When a camera's poses disagree with the fused trajectory (the rig put
+    it in the wrong place: RIG_DISAGREE_CHI2), re-pose it against the IMU
+    and the other cameras (``refine_extrinsics``, as ``--refine-rig``) and
+    keep the correction if its poses then fit better. Either way the
+    warnings in the offsets say so."""
+    fit = camera_fit(res, list(inputs.cameras))
+    timed = [c for c in sorted(inputs.cameras) if offsets["cameras"].get(c, {}).get("clock_offset_s") is not None]
+    off = [c for c in timed[1:] if fit.get(c, 0.0) > RIG_DISAGREE_CHI2]
+    if not off:
+        return inputs, res, None
+    corr = refine_extrinsics(inputs, offsets, only=off)
+    trial_inputs = dataclasses.replace(inputs, cameras=apply_extrinsics(inputs.cameras, corr))
+    trial = track_with(trial_inputs, offsets, res.method)
+    after = camera_fit(trial, list(inputs.cameras))
+    warnings = offsets.setdefault("warnings", [])
+    if all(after.get(c, np.inf) < fit[c] for c in off):
+        for c in off:
+            warnings.append(f"{c}: its poses disagreed with the rig (median chi-square per dof {fit[c]:.1f}); re-posed by "
+                            f"{corr[c]['shift_m'] * 1e3:.1f} mm, {corr[c]['rotation_deg']:.2f} deg against the IMU and the other "
+                            f"cameras ({after[c]:.1f} after; output/rig_refined.json)")
+        trial.offsets = offsets
+        return trial_inputs, trial, corr
+    for c in off:
+        warnings.append(f"{c}: its poses disagree with the rig (median chi-square per dof {fit[c]:.1f}) and re-posing it "
+                        "against the IMU did not help: check its calibration")
+    return inputs, res, None
 
 
 def write_refined_rig(session: Session, corrections: dict[str, dict]) -> Path:
@@ -459,7 +492,46 @@ def write_track_outputs(session: Session, res: TrackResult) -> list[Path]:
                                               "gravity_std_m_s2": None if res.gravity_std is None else res.gravity_std.tolist(),
                                               "imu_bias": res.imu_bias}
     formats.write_json(paths[4], {"method": res.method, **res.offsets, **gravity})
+    if res.verdicts is not None:
+        paths.append(out / "verdicts.json")
+        formats.write_json(paths[-1], res.verdicts)
     return paths
+
+
+def task_verdicts(inputs: TrackInputs, res: TrackResult) -> dict:
+    """Each task of ``segments.json`` (or, before ``agrumi segment``, the whole
+    session as one span) judged ok / suspect / bad from the session's own
+    consistency (``verdict.task_verdict``): the ``output/verdicts.json``
+    layout."""
+    from .verdict import TaskEvidence, roll_residuals, storage_in_world, task_verdict
+
+    session = inputs.session
+    seg = session.output / "segments.json"
+    tasks = formats.read_json(seg)["tasks"] if seg.is_file() else [
+        {"index": None, "start_time": float(res.t[0]), "end_time": float(res.t[-1]), "complete": None}]
+    p, R = res.T_world_cam[:, :3, 3], res.T_world_cam[:, :3, :3]
+    roll = roll_residuals(res.t, inputs.video_rotation, R) if inputs.video_rotation is not None else None
+    views = storage_views(session)
+    storage = center = None
+    if views is not None and len(views[0]):
+        storage = storage_in_world(res.t, p, R, views[0], views[2])
+        ok = np.isfinite(storage[:, 0])
+        center = np.median(storage[ok], axis=0) if ok.any() else None
+    nis = res.nis if res.nis is not None else np.full(len(res.meas_t), np.nan)
+    chi2 = res.pose_chi2 if res.pose_chi2 is not None else np.zeros(len(res.meas_t))
+    clock = [w for w in res.offsets.get("warnings", [])]
+    out = []
+    for task in tasks:
+        a, b = task["start_time"], task["end_time"]
+        f = (res.t >= a) & (res.t <= b)
+        m = (res.meas_t >= a) & (res.meas_t <= b)
+        sw = None if storage is None else storage[(views[0] >= a) & (views[0] <= b)]
+        ev = TaskEvidence(res.t[f], res.pos_std[f], res.since_update[f], chi2[m], nis[m],
+                          None if roll is None else roll[f][np.isfinite(roll[f])], sw)
+        v = task_verdict(ev, clock, center)
+        out.append({"index": task["index"], "start_time": a, "end_time": b, "complete": task.get("complete"), **v})
+    worst = max((("ok", "suspect", "bad").index(v["verdict"]) for v in out), default=0)
+    return {"method": res.method, "session": ("ok", "suspect", "bad")[worst], "clock_warnings": clock, "tasks": out}
 
 
 # -- agrumi fuse: any IMU with any pose source ---------------------------------------------
@@ -531,7 +603,7 @@ def run_fuse(imu_path: str | Path, poses_path: str | Path, out_path: str | Path,
     offset, std = float(time_offset_s), None
     meas = PoseMeasurements(t, xyz, R, cov, np.zeros(len(t), int))
     if estimate_offset:
-        lag, dt = _rate_lag(t)
+        lag, dt = rate_lag(t)
         ta, tb, w = body_rates(t, R, 1.5 * dt, lag)
         if len(ta) < MIN_RATE_FRAMES:
             raise InputError(f"{poses_path}: only {len(ta)} pose pairs {RATE_WINDOW_S:g} s apart; {MIN_RATE_FRAMES} are "

@@ -1,0 +1,220 @@
+"""The whole chain over many simulated sessions, as a user runs it: the spread of
+the errors, not one seed's figures (issue 15).
+
+Each session is simulated (``agrumi simulate``), then ``agrumi segment``,
+``calibrate-rig``, ``localize`` and ``track`` run on it in that order with their
+defaults, and the outputs are compared with ``groundtruth/``:
+
+- tasks found against the truth, and the largest boundary error (frames);
+- the rig: each camera's position and rotation error;
+- every clock offset's error (the IMU's to the session clock, each camera's);
+- the trajectory (``trajectory.tum``) in the world frame with no alignment:
+  position and rotation RMSE and max;
+- each task's verdict (``output/verdicts.json``) against its true position
+  RMSE: a task marked ``ok`` whose true error is over 1 cm is a miss.
+
+It prints each session's row, then the distributions (median, p90, worst), the
+share of sessions within each target, and writes everything to a JSON.
+
+    python benchmarks/sweep.py [--quick 20] [--paper 10] [--variants 5] [--seed0 100]
+                               [--jobs 1] [--json sweep.json] [--keep DIR]
+
+The default seeds start at 100, away from the tests' fixed seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+#: (label, preset, simulate keyword arguments)
+VARIANTS = {
+    "quick": ("quick", {}),
+    "paper": ("paper", {}),
+    "occlusion": ("occlusion", {}),
+    "cameras3": ("quick", {"n_external": 3}),
+    "dropout": ("quick", {"finger_dropout": 0.2}),
+    "storage-occluded": ("quick", {"storage_occluded": True}),
+}
+#: the issue's targets
+TARGET_OFFSET_S = 0.002
+TARGET_RMSE_M = {"paper": 0.003, "occlusion": 0.003, "quick": 0.005}
+OK_MAX_TRUE_RMSE_M = 0.01
+
+
+def run_one(variant: str, seed: int, root: Path, keep: bool) -> dict:
+    """Simulate one session, run the chain on it, score it against its truth."""
+    from agrumi.config import load_session
+    from agrumi.evaluation import rig_errors, trajectory_errors
+    from agrumi.formats import read_json, read_rig_json, read_tum
+    from agrumi.localize import run_localize
+    from agrumi.rig import run_calibrate_rig
+    from agrumi.segment import run_segment
+    from agrumi.sim.session import simulate
+    from agrumi.track import run_track
+
+    preset, kw = VARIANTS[variant]
+    d = root / f"{variant}-{seed}"
+    row: dict = {"variant": variant, "preset": preset, "seed": seed}
+    times = {}
+    try:
+        t0 = time.perf_counter()
+        simulate(d, preset, seed=seed, overwrite=True, **kw)
+        times["simulate"] = time.perf_counter() - t0
+        s = load_session(d)
+        truth_tasks = read_json(d / "groundtruth/events.json")["tasks"]
+        for name, fn in (("segment", lambda: run_segment(d)), ("calibrate-rig", lambda: run_calibrate_rig(d)),
+                         ("localize", lambda: run_localize(d)), ("track", lambda: run_track(d))):
+            t0 = time.perf_counter()
+            res = fn()
+            times[name] = time.perf_counter() - t0
+            if name == "segment":
+                found = res.tasks
+                row["tasks_true"], row["tasks_found"] = len(truth_tasks), len(found)
+                if len(found) == len(truth_tasks):
+                    row["boundary_frames"] = int(max(max(abs(f.start_frame - t["start_frame"]), abs(f.end_frame - t["end_frame"]))
+                                                     for f, t in zip(found, truth_tasks)))
+            if name == "calibrate-rig":
+                truth = read_rig_json(d / "groundtruth/rig.json")
+                row["rig"] = {c: {"pos_mm": dp * 1e3, "rot_deg": dr}
+                              for c, (dp, dr) in rig_errors(res.rig, {n: T for n, (T, _) in truth.items()}).items() if c != "cam0"}
+        tr = res
+        truth_rig = read_rig_json(d / "groundtruth/rig.json")
+        imu_true = read_json(d / "groundtruth/imu.json")["time_offset_s"]
+        off = tr.offsets
+        row["offset_ms"] = {"imu": (off["imu"]["time_offset_s"] - imu_true) * 1e3}
+        for c, (_, o_true) in truth_rig.items():
+            e = off["cameras"].get(c, {})
+            row["offset_ms"][c] = None if e.get("clock_offset_s") is None else (e["clock_offset_s"] - o_true) * 1e3
+        row["dropped"] = {c: e["dropped"] for c, e in off["cameras"].items() if e.get("dropped")}
+        row["ambiguous"] = off.get("warnings", [])
+        t, xyz, q = read_tum(s.path(s.config.groundtruth.trajectory))
+        ep, er, _, inside = trajectory_errors(tr.t, tr.T_world_cam, t, xyz, q)
+        row["pos_rmse_mm"] = float(np.sqrt(np.mean(ep ** 2)) * 1e3)
+        row["pos_max_mm"] = float(ep.max() * 1e3)
+        row["rot_rmse_deg"] = float(np.sqrt(np.mean(er ** 2)))
+        row["rot_max_deg"] = float(er.max())
+        # each task's true error beside its verdict
+        verdicts = read_json(d / "output/verdicts.json")["tasks"] if (d / "output/verdicts.json").is_file() else []
+        tq = tr.t[inside]
+        row["tasks"] = []
+        for v in verdicts:
+            m = (tq >= v["start_time"]) & (tq <= v["end_time"])
+            true = float(np.sqrt(np.mean(ep[m] ** 2)) * 1e3) if m.any() else None
+            row["tasks"].append({"index": v["index"], "verdict": v["verdict"], "reasons": v["reasons"], "true_rmse_mm": true})
+    except Exception as e:  # a failed session is a row too: the sweep is about every session
+        row["error"] = f"{type(e).__name__}: {e}"
+        row["traceback"] = traceback.format_exc()
+    row["times_s"] = times
+    if not keep:
+        shutil.rmtree(d, ignore_errors=True)
+    return row
+
+
+def within(row: dict) -> dict[str, bool]:
+    """Which of the issue's targets a session meets."""
+    if "error" in row:
+        return {"tasks": False, "offsets": False, "rmse": False, "verdict": False}
+    offs = [v for v in row["offset_ms"].values() if v is not None]
+    return {
+        "tasks": row.get("tasks_found") == row.get("tasks_true"),
+        "offsets": bool(offs) and max(abs(v) for v in offs) <= TARGET_OFFSET_S * 1e3 and not row["dropped"],
+        "rmse": row["pos_rmse_mm"] <= TARGET_RMSE_M.get(row["preset"], 0.005) * 1e3,
+        # no task marked ok whose true error exceeds 1 cm
+        "verdict": not any(t["verdict"] == "ok" and (t["true_rmse_mm"] or 0) > OK_MAX_TRUE_RMSE_M * 1e3 for t in row["tasks"]),
+    }
+
+
+def flagged(row: dict) -> bool:
+    """A session outside target must say so: some task not ok, or an ambiguity warning."""
+    return "error" in row or bool(row["ambiguous"]) or any(t["verdict"] != "ok" for t in row["tasks"])
+
+
+def fmt_row(r: dict) -> str:
+    if "error" in r:
+        return f"| {r['variant']} | {r['seed']} | failed: {r['error'][:120]} |"
+    offs = ", ".join(f"{k} {v:+.1f}" if v is not None else f"{k} dropped" for k, v in r["offset_ms"].items())
+    rig = ", ".join(f"{c} {e['pos_mm']:.0f}mm/{e['rot_deg']:.2f}deg" for c, e in r["rig"].items())
+    verd = "".join({"ok": "o", "suspect": "s", "bad": "B"}[t["verdict"]] for t in r["tasks"]) or "-"
+    true = ",".join(f"{t['true_rmse_mm']:.0f}" if t["true_rmse_mm"] is not None else "-" for t in r["tasks"])
+    return (f"| {r['variant']} | {r['seed']} | {r.get('tasks_found')}/{r.get('tasks_true')} ({r.get('boundary_frames', '-')}) | {rig} | "
+            f"{offs} | {r['pos_rmse_mm']:.1f} ({r['pos_max_mm']:.0f}) | {r['rot_rmse_deg']:.2f} | {verd} [{true}] |")
+
+
+def pct(x, p):
+    return float(np.percentile(x, p)) if len(x) else float("nan")
+
+
+def summary(rows: list[dict]) -> str:
+    out = ["", "| variant | sessions | pos RMSE median / p90 / worst (mm) | max offset error median / p90 / worst (ms) "
+               "| tasks all found | offsets within 2 ms | RMSE within target | no wrong ok | outside target but flagged |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for variant in list(VARIANTS) + ["all"]:
+        rs = [r for r in rows if variant in ("all", r["variant"])]
+        if not rs:
+            continue
+        good = [r for r in rs if "error" not in r]
+        e = [r["pos_rmse_mm"] for r in good]
+        o = [max(abs(v) for v in r["offset_ms"].values() if v is not None) for r in good]
+        w = [within(r) for r in rs]
+        outside = [r for r, x in zip(rs, w) if not (x["offsets"] and x["rmse"])]
+        share = lambda k: f"{sum(x[k] for x in w)}/{len(rs)}"  # noqa: E731
+        out.append(f"| {variant} | {len(rs)} | {pct(e, 50):.2f} / {pct(e, 90):.2f} / {max(e, default=float('nan')):.2f} | "
+                   f"{pct(o, 50):.2f} / {pct(o, 90):.2f} / {max(o, default=float('nan')):.2f} | {share('tasks')} | "
+                   f"{share('offsets')} | {share('rmse')} | {share('verdict')} | {sum(flagged(r) for r in outside)}/{len(outside)} |")
+    # how well the verdict predicts the true error, task by task
+    tasks = [t for r in rows if "error" not in r for t in r["tasks"] if t["true_rmse_mm"] is not None]
+    if tasks:
+        out += ["", "| verdict | tasks | true position RMSE median / p90 / worst (mm) | over 1 cm |", "|---|---|---|---|"]
+        for v in ("ok", "suspect", "bad"):
+            e = [t["true_rmse_mm"] for t in tasks if t["verdict"] == v]
+            if e:
+                out.append(f"| {v} | {len(e)} | {pct(e, 50):.2f} / {pct(e, 90):.2f} / {max(e):.2f} | {sum(x > 10 for x in e)} |")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", type=int, default=20, help="quick-preset sessions")
+    ap.add_argument("--paper", type=int, default=10, help="paper-preset sessions")
+    ap.add_argument("--variants", type=int, default=5, help="sessions of each of occlusion, cameras3, dropout, storage-occluded")
+    ap.add_argument("--only", nargs="*", default=None, help="run only these variants")
+    ap.add_argument("--seed0", type=int, default=100)
+    ap.add_argument("--jobs", type=int, default=1, help="sessions at once (each stage already uses every core)")
+    ap.add_argument("--json", type=Path, default=Path("sweep.json"))
+    ap.add_argument("--keep", type=Path, default=None, help="keep the sessions in this folder")
+    a = ap.parse_args()
+    counts = {"quick": a.quick, "paper": a.paper, **{v: a.variants for v in ("occlusion", "cameras3", "dropout", "storage-occluded")}}
+    jobs = [(v, a.seed0 + k) for v, n in counts.items() if a.only is None or v in a.only for k in range(n)]
+    root = a.keep or Path(tempfile.mkdtemp(prefix="agrumi-sweep-"))
+    root.mkdir(parents=True, exist_ok=True)
+    print(f"# sweep: {len(jobs)} sessions in {root}\n")
+    print("| variant | seed | tasks (boundary frames) | rig error | offset errors (ms) | pos RMSE (max) mm | rot RMSE deg "
+          "| verdicts [true task RMSE mm] |")
+    print("|---|---|---|---|---|---|---|---|")
+    rows = []
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=a.jobs) as pool:
+        for row in pool.map(run_one, *zip(*jobs), [root] * len(jobs), [a.keep is not None] * len(jobs)):
+            rows.append(row)
+            print(fmt_row(row), flush=True)
+            a.json.write_text(json.dumps({"rows": rows}, indent=1))
+    print(summary(rows))
+    print(f"\n{len(rows)} sessions in {time.perf_counter() - t0:.0f} s")
+    a.json.write_text(json.dumps({"rows": rows, "summary": summary(rows)}, indent=1))
+    if a.keep is None:
+        shutil.rmtree(root, ignore_errors=True)
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    main()
