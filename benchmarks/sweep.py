@@ -36,11 +36,13 @@ from pathlib import Path
 
 import numpy as np
 
-#: (label, preset, simulate keyword arguments)
+#: (label, preset, simulate keyword arguments). The paper and occlusion
+#: presets run with 2 apples instead of 3 to keep the sweep affordable on two
+#: cores (rendering is most of its time); the chain is the same.
 VARIANTS = {
     "quick": ("quick", {}),
-    "paper": ("paper", {}),
-    "occlusion": ("occlusion", {}),
+    "paper": ("paper", {"n_tasks": 2}),
+    "occlusion": ("occlusion", {"n_tasks": 2}),
     "cameras3": ("quick", {"n_external": 3}),
     "dropout": ("quick", {"finger_dropout": 0.2}),
     "storage-occluded": ("quick", {"storage_occluded": True}),

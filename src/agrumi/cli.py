@@ -236,7 +236,7 @@ def track(
 def verdict_table(verdicts: dict) -> Table:
     """output/verdicts.json as a table: one row per task."""
     table = Table(title=f"Trajectory verdicts (session: {verdicts['session']})")
-    for col in ("task", "s", "verdict", "poses", "cover", "gap s", "chi2", "storage mm", "roll rad/s"):
+    for col in ("task", "s", "verdict", "poses", "cover", "gap s", "chi2", "storage mm", "video lag ms"):
         table.add_column(col)
     colour = {"ok": "green", "suspect": "yellow", "bad": "red"}
     for v in verdicts["tasks"]:
@@ -244,7 +244,7 @@ def verdict_table(verdicts: dict) -> Table:
         table.add_row("-" if v["index"] is None else str(v["index"]), f"{v['start_time']:.1f}-{v['end_time']:.1f}",
                       f"[{colour[v['verdict']]}]{v['verdict']}[/]", str(f.get("poses")), f"{f.get('coverage', 0):.0%}",
                       f"{f.get('longest_gap_s', float('nan')):.2f}", f"{f.get('median_pose_chi2', float('nan')):.2f}",
-                      f"{f.get('storage_spread_m', float('nan')) * 1e3:.1f}", f"{f.get('video_roll_rms_rad_s', float('nan')):.2f}")
+                      f"{f.get('storage_spread_m', float('nan')) * 1e3:.1f}", f"{f.get('video_lag_s', float('nan')) * 1e3:+.1f}")
     return table
 
 

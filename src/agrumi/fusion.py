@@ -266,13 +266,22 @@ def initial_gravity(imu: ImuSamples, meas: PoseMeasurements, R_imu_cam: np.ndarr
     """Gravity in the world frame: the specific force rotated into the world,
     averaged over the session, is -g plus the mean acceleration, which is
     (v_end - v_start) / duration, about zero for a hand that starts and ends at
-    rest. Scaled to standard gravity."""
-    m = (imu.t >= meas.t[0]) & (imu.t <= meas.t[-1])
+    rest. Scaled to standard gravity. Poses whose rotation is not measured
+    (position-only: a rotation std over 0.1 rad) are left out, and of poses
+    at one instant the first is taken."""
+    good = np.trace(meas.cov[:, 3:6, 3:6], axis1=1, axis2=2) < 3 * 0.1 ** 2
+    if good.sum() < 2:
+        good[:] = True
+    t_r, first = np.unique(meas.t[good], return_index=True)
+    R_r = meas.R[good][first]
+    if len(t_r) < 2:
+        raise InputError("gravity: fewer than 2 poses with a rotation to turn the specific force into the world")
+    m = (imu.t >= t_r[0]) & (imu.t <= t_r[-1])
     if m.sum() < 10:
         raise InputError("gravity: fewer than 10 IMU samples inside the span of the poses")
     from scipy.spatial.transform import Slerp
 
-    R_wc = Slerp(meas.t, Rotation.from_matrix(meas.R))(imu.t[m]).as_matrix()
+    R_wc = Slerp(t_r, Rotation.from_matrix(R_r))(imu.t[m]).as_matrix()
     f_w = np.einsum("nij,jk,nk->ni", R_wc, R_imu_cam.T, imu.accel[m])
     g = -f_w.mean(axis=0)
     return g / np.linalg.norm(g) * GRAVITY_M_S2
@@ -535,7 +544,9 @@ def _fuse(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_ca
     pre_args = (pre.dt, pre.dR, pre.dv, pre.dp, pre.dR_dbg, pre.dv_dba, pre.dv_dbg, pre.dp_dba, pre.dp_dbg, pre.cov)
 
     # the first state: the first measurement's pose, at rest
-    j0 = int(np.flatnonzero(mk)[0])
+    # (of a pose whose rotation is measured: a position-only one's may be flipped)
+    rot_ok = mk & (np.trace(meas.cov[:, 3:6, 3:6], axis1=1, axis2=2) < 3 * 0.1 ** 2)
+    j0 = int(np.flatnonzero(rot_ok if rot_ok.any() else mk)[0])
     R0 = meas.R[j0] @ R_ic.T
     x0 = np.concatenate([meas.p[j0] - R0 @ t_ic, np.zeros(9), g0])
     o = options

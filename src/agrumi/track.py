@@ -503,14 +503,14 @@ def task_verdicts(inputs: TrackInputs, res: TrackResult) -> dict:
     session as one span) judged ok / suspect / bad from the session's own
     consistency (``verdict.task_verdict``): the ``output/verdicts.json``
     layout."""
-    from .verdict import TaskEvidence, roll_residuals, storage_in_world, task_verdict
+    from .verdict import TaskEvidence, roll_rates, storage_in_world, task_verdict
 
     session = inputs.session
     seg = session.output / "segments.json"
     tasks = formats.read_json(seg)["tasks"] if seg.is_file() else [
         {"index": None, "start_time": float(res.t[0]), "end_time": float(res.t[-1]), "complete": None}]
     p, R = res.T_world_cam[:, :3, 3], res.T_world_cam[:, :3, :3]
-    roll = roll_residuals(res.t, inputs.video_rotation, R) if inputs.video_rotation is not None else None
+    roll = roll_rates(res.t, inputs.video_rotation, R) if inputs.video_rotation is not None else None
     views = storage_views(session)
     storage = center = None
     if views is not None and len(views[0]):
@@ -527,7 +527,7 @@ def task_verdicts(inputs: TrackInputs, res: TrackResult) -> dict:
         m = (res.meas_t >= a) & (res.meas_t <= b)
         sw = None if storage is None else storage[(views[0] >= a) & (views[0] <= b)]
         ev = TaskEvidence(res.t[f], res.pos_std[f], res.since_update[f], chi2[m], nis[m],
-                          None if roll is None else roll[f][np.isfinite(roll[f])], sw)
+                          None if roll is None else roll[0][f], None if roll is None else roll[1][f], sw)
         v = task_verdict(ev, clock, center)
         out.append({"index": task["index"], "start_time": a, "end_time": b, "complete": task.get("complete"), **v})
     worst = max((("ok", "suspect", "bad").index(v["verdict"]) for v in out), default=0)

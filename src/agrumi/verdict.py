@@ -11,9 +11,9 @@ saying so:
   the IMU and the poses before it;
 - **coverage** by marker poses and the **longest gap** between them, and the
   fused position's standard deviation;
-- **the on-board video**: its frame-to-frame roll against the trajectory's on
-  the session clock (``flow``), which catches a trajectory in the wrong place
-  in time; and the storage marker, fixed in the world, placed through the
+- **the on-board video**: the lag between its frame-to-frame roll and the
+  trajectory's on the session clock (``flow``), which catches a trajectory in
+  the wrong place in time; and the storage marker, fixed in the world, placed through the
   trajectory at every on-board sighting, which catches one in the wrong place;
 - **the clocks**: an ambiguous or disagreeing clock (``clocksync``'s warnings).
 
@@ -36,8 +36,12 @@ COVERAGE_SUSPECT, COVERAGE_BAD = 0.6, 0.3
 GAP_SUSPECT_S, GAP_BAD_S = 1.0, 2.0
 #: the largest fused position std (m), above these
 POS_STD_SUSPECT_M, POS_STD_BAD_M = 0.005, 0.01
-#: the video's roll rate against the trajectory's (rms rad/s), above these
-ROLL_SUSPECT_RAD_S, ROLL_BAD_RAD_S = 0.25, 0.6
+#: the lag between the video's roll and the trajectory's (s), above these: the
+#: trajectory is in the wrong place in time (a wrong clock), which the
+#: cameras and the IMU can agree on
+LAG_SUSPECT_S, LAG_BAD_S = 0.004, 0.010
+#: the lag is only measured in a task that rolls this fast (rms rad/s)
+MIN_ROLL_RMS_RAD_S = 0.5
 #: the storage marker's spread in the world through the trajectory (median m), above these
 STORAGE_SUSPECT_M, STORAGE_BAD_M = 0.03, 0.06
 #: fewer poses than this in a task: its residuals say nothing
@@ -53,7 +57,8 @@ class TaskEvidence:
     since_update_s: np.ndarray  # (K,)
     pose_chi2: np.ndarray  # (M,) each pose's residual against the smoother, chi-square per dof
     pose_nis: np.ndarray  # (M,) each pose's forward innovation, per dof
-    roll_residual_rad_s: np.ndarray | None = None  # (F,) video roll rate minus the trajectory's
+    video_roll_rad_s: np.ndarray | None = None  # (K,) the video's roll rate at each frame (NaN where none)
+    traj_roll_rad_s: np.ndarray | None = None  # (K,) the trajectory's, between the same frames
     storage_world_m: np.ndarray | None = None  # (S,3) the storage marker through the trajectory
 
 
@@ -103,13 +108,13 @@ def task_verdict(ev: TaskEvidence, clock_warnings: list[str], storage_center: np
     g = _grade(std, POS_STD_SUSPECT_M, POS_STD_BAD_M)
     if g:
         checks.append((g, f"position std up to {std * 1e3:.1f} mm"))
-    if ev.roll_residual_rad_s is not None and len(ev.roll_residual_rad_s) >= 20:
-        r = float(np.sqrt(np.mean(ev.roll_residual_rad_s ** 2)))
-        figures["video_roll_rms_rad_s"] = r
-        g = _grade(r, ROLL_SUSPECT_RAD_S, ROLL_BAD_RAD_S)
-        if g:
-            checks.append((g, f"the on-board video turns differently from the trajectory ({r:.2f} rad/s rms): "
-                              "its clock or rotation is off"))
+    if ev.video_roll_rad_s is not None:
+        lag = video_lag(ev.t_frames, ev.video_roll_rad_s, ev.traj_roll_rad_s)
+        if lag is not None:
+            figures["video_lag_s"] = lag
+            g = _grade(abs(lag), LAG_SUSPECT_S, LAG_BAD_S)
+            if g:
+                checks.append((g, f"the on-board video turns {lag * 1e3:+.1f} ms from the trajectory: its clock is off"))
     if ev.storage_world_m is not None and storage_center is not None and np.isfinite(ev.storage_world_m[:, 0]).sum() >= 5:
         sw = ev.storage_world_m[np.isfinite(ev.storage_world_m[:, 0])]
         d = float(np.median(np.linalg.norm(sw - storage_center, axis=1)))
@@ -132,17 +137,36 @@ def _longest_gap(t: np.ndarray, since: np.ndarray) -> float:
     return float(np.where(np.isfinite(since), since, t - t[0]).max())
 
 
-def roll_residuals(t_frames: np.ndarray, video_rotvec: np.ndarray, R_world_cam: np.ndarray) -> np.ndarray:
+def roll_rates(t_frames: np.ndarray, video_rotvec: np.ndarray, R_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(K,) the video's roll rate (about the optical axis, rad/s; NaN where
-    none) minus the trajectory's between the same frames. Roll, as in
+    none) and the trajectory's between the same frames. Roll, as in
     ``clocksync``: translation shows up as pitch and yaw, never as roll."""
     from .fusion import so3_log
 
     rel = so3_log(np.einsum("nji,njk->nik", R_world_cam[:-1], R_world_cam[1:]))
     dt = np.diff(t_frames)
-    out = np.full(len(t_frames), np.nan)
-    out[1:] = (video_rotvec[1:, 2] - rel[:, 2]) / dt
-    return out
+    video, traj = np.full(len(t_frames), np.nan), np.full(len(t_frames), np.nan)
+    video[1:] = video_rotvec[1:, 2] / dt
+    traj[1:] = rel[:, 2] / dt
+    return video, traj
+
+
+def video_lag(t: np.ndarray, video: np.ndarray, traj: np.ndarray, span_s: float = 0.1, step_s: float = 0.001) -> float | None:
+    """The lag (s) that best lays the trajectory's roll rate onto the video's
+    within a task: positive when the trajectory runs late. None when the task
+    rolls too little to tell, or the best lag is at the edge of the search."""
+    m = np.isfinite(video) & np.isfinite(traj)
+    if m.sum() < 20 or np.sqrt(np.mean(traj[m] ** 2)) < MIN_ROLL_RMS_RAD_S:
+        return None
+    tm, v = t[m], video[m]
+    grid = np.arange(-span_s, span_s + step_s / 2, step_s)
+    cost = np.array([np.sum((v - np.interp(tm + d, tm, traj[m])) ** 2) for d in grid])
+    k = int(np.argmin(cost))
+    if k in (0, len(grid) - 1):
+        return None
+    a, b, c = cost[k - 1], cost[k], cost[k + 1]
+    den = a - 2 * b + c
+    return float(grid[k] + (0.5 * step_s * (a - c) / den if den > 0 else 0.0))
 
 
 def storage_in_world(t_frames: np.ndarray, p: np.ndarray, R: np.ndarray, t_seen: np.ndarray,
