@@ -65,7 +65,7 @@ def rig_run(quick_session):
     refined = run_calibrate_rig(quick_session, refine=True)
     loc = run_localize(quick_session, detections=refined.body_detections)
     truth = {n: T for n, (T, _) in read_rig_json(quick_session / "groundtruth/rig.json").items()}
-    return {"nm": nm, "refined": refined, "loc": loc, "truth": truth}
+    return {"nm": nm, "plain": plain, "refined": refined, "loc": loc, "truth": truth}
 
 
 def test_rig_matches_the_ground_truth(rig_run):
@@ -76,7 +76,8 @@ def test_rig_matches_the_ground_truth(rig_run):
     is met on the paper preset (docs/benchmarks.md), not at this resolution."""
     nm = rig_errors(rig_run["nm"], rig_run["truth"])
     ba = rig_errors(rig_run["refined"].rig, rig_run["truth"])
-    assert max(nm["cam0"]) < 1e-9  # cam0 is its mount: the world is its tag
+    # cam0 is its mount: the world is its tag (to round-off: arccos near 1 resolves ~1e-6 deg)
+    assert nm["cam0"][0] < 1e-9 and nm["cam0"][1] < 1e-5
     assert nm["cam1"][0] < 0.01 and nm["cam1"][1] < 0.5, nm
     assert ba["cam1"][0] < 0.006 and ba["cam1"][1] < 0.3, ba
     assert ba["cam1"][0] < nm["cam1"][0] and ba["cam1"][1] < nm["cam1"][1], (nm, ba)
@@ -94,6 +95,137 @@ def test_rig_json_holds_poses_and_residuals(rig_run, quick_session):
         assert r["tag_reprojection_px_rms"] < 1.5
     assert data["method"] == "nelder-mead + bundle adjustment"
     assert data["refine"]["body_instants"] >= 10  # the gripper's markers entered the adjustment (measured 22)
+
+
+
+# -- how good the rig says it is ------------------------------------------------------------
+def _pose_error6(T, T_true) -> np.ndarray:
+    """[position m, rotation rad] of T against T_true, both in the world frame (the covariance's convention)."""
+    from scipy.spatial.transform import Rotation
+
+    return np.concatenate([T[:3, 3] - T_true[:3, 3], Rotation.from_matrix(T[:3, :3] @ T_true[:3, :3].T).as_rotvec()])
+
+
+@pytest.mark.parametrize("which", ["plain", "refined"])
+def test_rig_covariance_is_psd_zero_for_cam0_and_covers_the_true_error(rig_run, which):
+    """Each run's 6x6 covariance: cam0's is zero, cam1's symmetric positive definite with a position sigma of 1 mm to
+    5 cm, and cam1's true error lies within it (measured on this session: Nelder-Mead 3.1 mm / 0.04 deg against
+    sigmas of 7.2 mm / 0.10 deg, the bundle adjustment 6.7 mm / 0.03 deg against 7.3 mm / 0.10 deg)."""
+    from agrumi.rig import covariance_stds
+
+    r = rig_run[which]
+    assert np.array_equal(r.covariances["cam0"], np.zeros((6, 6)))
+    C = r.covariances["cam1"]
+    assert C.shape == (6, 6) and np.allclose(C, C.T)
+    assert np.linalg.eigvalsh(C).min() > 0
+    ps, rs = covariance_stds(C)
+    assert 0.001 < ps < 0.05 and 0.01 < rs < 1.0, (ps, rs)
+    e = _pose_error6(r.rig["cam1"], rig_run["truth"]["cam1"])
+    assert np.linalg.norm(e[:3]) < 3 * ps and np.degrees(np.linalg.norm(e[3:])) < 3 * rs, (e, ps, rs)
+    # in its shape too: the Mahalanobis distance of the position error, below chi-square(3)'s 99 % point
+    assert e[:3] @ np.linalg.solve(C[:3, :3], e[:3]) < 11.34, (e[:3], C[:3, :3])
+
+
+def test_rig_json_holds_the_covariances_and_old_files_read(rig_run, quick_session, tmp_path):
+    """rig.json's cov_6x6, position_std_m and rotation_std_deg match the result; read_rig_covariances gives None
+    for a rig.json without them (the ground truth's) and refuses a malformed one; read_rig_json is unchanged."""
+    import json
+
+    from agrumi.errors import FormatError
+    from agrumi.formats import read_json, read_rig_covariances
+    from agrumi.rig import covariance_stds
+
+    path = quick_session / "output/rig.json"
+    covs = read_rig_covariances(path)
+    r = rig_run["refined"]
+    assert set(covs) == {"cam0", "cam1"}
+    assert np.allclose(covs["cam1"], r.covariances["cam1"]) and not covs["cam0"].any()
+    c = read_json(path)["cameras"]["cam1"]
+    ps, rs = covariance_stds(covs["cam1"])
+    assert c["position_std_m"] == pytest.approx(ps) and c["rotation_std_deg"] == pytest.approx(rs)
+    rig = read_rig_json(path)  # {name: (T, clock_offset)} as before
+    assert np.allclose(rig["cam1"][0], r.rig["cam1"]) and rig["cam1"][1] is None
+    assert read_rig_covariances(quick_session / "groundtruth/rig.json") == {"cam0": None, "cam1": None}
+    data = read_json(path)
+    data["cameras"]["cam1"]["cov_6x6"] = [[1.0, 2.0], [3.0, 4.0]]
+    (tmp_path / "rig.json").write_text(json.dumps(data))
+    with pytest.raises(FormatError, match=r"cameras.cam1.cov_6x6 must be a symmetric 6x6 matrix"):
+        read_rig_covariances(tmp_path / "rig.json")
+
+
+def test_heldout_selection_keeps_the_lower_score_and_records_it(rig_run, quick_session):
+    """With --refine, both methods are refitted on half the tag views and scored on the other half: the kept
+    method is the one with the lower held-out RMS (the adjustment on ties within 1 %), and rig.json says which and
+    both scores (measured: 0.140 px for the adjustment, 0.161 px for Nelder-Mead, over all 102 views)."""
+    from agrumi.formats import read_json
+    from agrumi.rig import HELDOUT_TOLERANCE, METHOD_BA, METHOD_NM
+
+    r = rig_run["refined"]
+    data = read_json(quick_session / "output/rig.json")
+    sel = data["selection"]
+    nm, ba = sel["heldout_px_rms"][METHOD_NM], sel["heldout_px_rms"][METHOD_BA]
+    assert 0.05 < ba < 1.0 and 0.05 < nm < 1.0, sel
+    assert sel["folds_fitted"] == 2 and sel["heldout_views"] == len(r.observations)
+    kept = METHOD_BA if ba <= nm * (1 + HELDOUT_TOLERANCE) else METHOD_NM
+    assert sel["kept"] == r.method == kept
+    assert data["method"] == {"bundle adjustment": "nelder-mead + bundle adjustment", "nelder-mead": "nelder-mead"}[kept]
+    assert ba < nm  # on this session the adjustment is the better fit, and kept
+    assert r.warnings == []
+    assert rig_run["plain"].selection is None and rig_run["plain"].method == METHOD_NM  # no check without --refine
+
+
+def test_selection_rule():
+    """select_method: the adjustment unless its held-out RMS is over 1 % above Nelder-Mead's; unscored, it is kept
+    with a warning."""
+    from agrumi.rig import METHOD_BA, METHOD_NM, select_method
+
+    def scores(nm, ba):
+        return {"heldout_px_rms": {METHOD_NM: nm, METHOD_BA: ba}}
+
+    assert select_method(scores(0.300, 0.250)) == (METHOD_BA, None)
+    assert select_method(scores(0.300, 0.302)) == (METHOD_BA, None)  # a tie
+    kept, warning = select_method(scores(0.300, 0.310))
+    assert kept == METHOD_NM and "rejected" in warning and "0.310 px" in warning and "0.300 px" in warning
+    kept, warning = select_method(scores(None, None))
+    assert kept == METHOD_BA and "could not be checked" in warning
+
+
+def test_a_worse_bundle_adjustment_is_rejected_and_said(quick_session, tmp_path, monkeypatch):
+    """A bundle adjustment that lands 2 cm off (here made so) scores worse on the held-out tag views: the
+    Nelder-Mead rig is kept, rig.json says so, and the warning reaches stderr even with --quiet."""
+    import agrumi.localize
+    import agrumi.rig as rig_module
+    from typer.testing import CliRunner
+
+    from agrumi.cli import app
+    from agrumi.formats import read_json
+
+    real = rig_module.refine_rig
+
+    def off_by_2cm(rig, *args, **kwargs):
+        r, summary = real(rig, *args, **kwargs)
+        r = dict(r)
+        r["cam1"] = r["cam1"].copy()
+        r["cam1"][:3, 3] += [0.02, 0.0, 0.0]
+        return r, summary
+
+    monkeypatch.setattr(rig_module, "refine_rig", off_by_2cm)
+    monkeypatch.setattr(agrumi.localize, "shared_body_views", lambda *a, **k: ([], None))  # the tags alone, quicker
+    root = _copy_with(quick_session, tmp_path, lambda cfg: None)
+    plain = rig_module.run_calibrate_rig(root)
+    r = rig_module.run_calibrate_rig(root, refine=True)
+    assert r.method == rig_module.METHOD_NM
+    assert np.allclose(r.rig["cam1"], plain.rig["cam1"])
+    nm, ba = (r.selection["heldout_px_rms"][m] for m in (rig_module.METHOD_NM, rig_module.METHOD_BA))
+    assert ba > 2 * nm, r.selection  # measured 3.7 px against 0.16 px
+    assert len(r.warnings) == 1 and "bundle adjustment was rejected" in r.warnings[0]
+    data = read_json(root / "output/rig.json")
+    assert data["method"] == "nelder-mead" and data["selection"]["kept"] == "nelder-mead"
+    assert data["refine"] is not None  # the adjustment ran: its summary stays
+    res = CliRunner().invoke(app, ["calibrate-rig", str(root), "--refine", "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert res.stdout == ""
+    assert "warning: calibrate-rig: the bundle adjustment was rejected" in " ".join(res.stderr.split())
 
 
 def _localized(quick_session):

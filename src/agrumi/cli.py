@@ -146,23 +146,36 @@ def calibrate_rig(
     from .rig import run_calibrate_rig
 
     r = _run(quiet, run_calibrate_rig, session, refine=refine, n_frames=frames)
+    # e.g. a rejected bundle adjustment: on stderr, --quiet or not
+    for w in r.warnings:
+        err.print(f"[yellow]warning: {w}[/]", highlight=False, soft_wrap=True)
     if quiet:
         return
+    from .rig import covariance_stds
+
     table = Table(title="External camera rig (world = the tag under cam0)")
-    for col in ("camera", "position (m)", "tag views", "position only", "flipped", "inconsistency (mm / deg)", "tag reprojection (px)"):
+    for col in ("camera", "position (m)", "1 sigma (mm / deg)", "tag views", "position only", "flipped", "inconsistency (mm / deg)",
+                "tag reprojection (px)"):
         table.add_column(col, justify="right")
     for name, T in r.rig.items():
         res = r.residuals[name]
         pos, rot = res["position_inconsistency_m_median"], res["rotation_inconsistency_deg_median"]
         inc = f"{'-' if pos is None else f'{pos * 1e3:.1f}'} / {'-' if rot is None else f'{rot:.2f}'}"
         rms = "-" if res["tag_reprojection_px_rms"] is None else f"{res['tag_reprojection_px_rms']:.2f}"
-        table.add_row(name, " ".join(f"{v:+.3f}" for v in T[:3, 3]), str(res["tag_views"]),
+        ps, rs = covariance_stds(r.covariances.get(name))
+        std = "-" if ps is None else f"{ps * 1e3:.1f} / {rs:.2f}"
+        table.add_row(name, " ".join(f"{v:+.3f}" for v in T[:3, 3]), std, str(res["tag_views"]),
                       str(res["position_only_views"]), str(res["rejected"]["flipped"]), inc, rms)
     out.print(table)
     if r.refine:
         out.print(f"Bundle adjustment: tag corners {r.refine['tag_reprojection_px_rms']:.2f} px RMS"
                   + (f", body markers {r.refine['body_reprojection_px_rms']:.2f} px RMS at {r.refine['body_instants']} instants"
                      if r.refine["body_reprojection_px_rms"] is not None else ", no shared body-marker views"))
+    if r.selection:
+        fmt = lambda v: "-" if v is None else f"{v:.3f} px"  # noqa: E731
+        scores = r.selection["heldout_px_rms"]
+        out.print(f"Held-out tag views ({r.selection['heldout_views']}): Nelder-Mead {fmt(scores['nelder-mead'])}, "
+                  f"bundle adjustment {fmt(scores['bundle adjustment'])} RMS; kept: {r.method}")
     out.print(f"Wrote {r.outputs[0]}")
 
 

@@ -633,11 +633,24 @@ def read_tag_detection_pkl(path: str | Path) -> list[dict]:
 
 
 # -- rig.json --------------------------------------------------------------------------
-def write_rig_json(path: str | Path, cameras: dict[str, tuple[np.ndarray, float | None, dict]], **extra: Any) -> None:
+def write_rig_json(path: str | Path, cameras: dict[str, tuple[np.ndarray, float | None, dict]],
+                   covariances: dict[str, np.ndarray | None] | None = None, **extra: Any) -> None:
     """``{"cameras": {name: {"T_world_cam": 4x4, "clock_offset": s | null, "residual": {...}}}, ...extra}``,
-    with session time = camera time + clock_offset (null: not known yet)."""
-    write_json(path, {"cameras": {n: {"T_world_cam": np.asarray(T).tolist(), "clock_offset": off, "residual": res}
-                                  for n, (T, off, res) in cameras.items()}, **extra})
+    with session time = camera time + clock_offset (null: not known yet). With
+    ``covariances``, each camera also gets ``cov_6x6`` (of [position m, rotation
+    rad] of T_world_cam, world frame; null: not known) and its ``position_std_m``
+    and ``rotation_std_deg``, the square roots of the two blocks' traces."""
+    out = {}
+    for n, (T, off, res) in cameras.items():
+        c = {"T_world_cam": np.asarray(T).tolist(), "clock_offset": off, "residual": res}
+        if covariances is not None:
+            cov = covariances.get(n)
+            cov = None if cov is None else np.asarray(cov, dtype=float)
+            c["cov_6x6"] = None if cov is None else cov.tolist()
+            c["position_std_m"] = None if cov is None else float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))
+            c["rotation_std_deg"] = None if cov is None else float(np.degrees(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0))))
+        out[n] = c
+    write_json(path, {"cameras": out, **extra})
 
 
 def read_rig_json(path: str | Path) -> dict[str, tuple[np.ndarray, float | None]]:

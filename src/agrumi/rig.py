@@ -11,7 +11,9 @@ solutions rejected first). ``refine_rig`` then goes further: a least-squares
 bundle adjustment over the tag corners themselves (pixel errors, so depth and
 lateral errors are weighed as the camera actually measures them) and, when the
 gripper's body markers were seen by two cameras at once while it was still,
-over those corners too.
+over those corners too. It is kept only if it reprojects held-out tag views
+no worse than Nelder-Mead (``heldout_scores``, ``select_method``); otherwise
+the result says so. ``rig_covariances`` tells how well each camera is placed.
 
 World frame: the frame of the tag under ``cam0`` (docs/conventions.md).
 The math here takes and returns arrays; ``run_calibrate_rig`` does the I/O.
@@ -45,6 +47,38 @@ from .video import VideoReader
 #: must not outweigh position
 POSITION_SCALE_M = 0.002
 ROTATION_SCALE_RAD = np.radians(2.0)
+
+#: pupil-apriltags (the AprilTag C library) puts pixel centres at (i + 0.5, j + 0.5),
+#: OpenCV and our camera models at (i, j) (AprilRobotics/apriltag issue 121): its raw
+#: corners are half a pixel right of and below where the camera model puts them. On
+#: quick simulated sessions (raw corners: the tag cells are under 7 px) their mean
+#: offset from the true projection was (+0.40..0.49, +0.49..0.57) px, and removing it
+#: cut the bundle-adjusted rig's rotation error from 0.13-0.22 deg to 0.004-0.11 deg
+#: (six sessions). The edge-fitted corners come out in OpenCV's convention whatever
+#: the starting corners, so the correction does not change them.
+APRILTAG_PIXEL_OFFSET = 0.5
+
+#: the frame-independent error of a tag corner (px), a floor under the one measured
+#: from the residuals (``rig_covariances``): on six quick simulated sessions the mean
+#: corner residual of each camera pair at the true rig (half-pixel offset removed)
+#: was 0.06-0.26 px, RMS 0.15.
+#: The tags are static, so every frame repeats it and averaging does not remove it;
+#: and the rig's poses absorb most of it, so the residuals at the solution show
+#: only part of it.
+CORNER_BIAS_PX = 0.15
+
+#: held-out comparison of Nelder-Mead and the bundle adjustment (``heldout_scores``)
+HELDOUT_FOLDS = 2
+#: the bundle adjustment is rejected when its held-out RMS is more than this
+#: fraction above Nelder-Mead's. It is the better-founded estimate (each corner
+#: weighed as the camera measures it, and the body markers), and the held-out
+#: score hardly tells good rigs apart: both methods' scores are dominated by the
+#: static corner errors every frame repeats (on one simulated session they
+#: differed by 0.001 % while the adjustment's true error was 5 times smaller), so
+#: a difference within 1 % is a tie. Rejections are for a clearly worse fit.
+HELDOUT_TOLERANCE = 0.01
+METHOD_NM = "nelder-mead"
+METHOD_BA = "bundle adjustment"
 
 
 @dataclass(frozen=True)
@@ -154,15 +188,27 @@ def predicted_tag_pose(rig: dict[str, np.ndarray], mounts: dict[str, np.ndarray]
 def inconsistency(rig, mounts, obs: list[TagObservation]) -> tuple[np.ndarray, np.ndarray]:
     """Per observation: position (m) and rotation (rad) between the measured and
     the predicted tag pose (rotation 0 for a position-only view)."""
-    dp, dr = np.empty(len(obs)), np.empty(len(obs))
-    pred = {}
-    for k, o in enumerate(obs):
-        P = pred.get((o.cam, o.owner))
-        if P is None:
-            P = pred[(o.cam, o.owner)] = predicted_tag_pose(rig, mounts, o.cam, o.owner)
-        dp[k] = np.linalg.norm(P[:3, 3] - o.T_cam_tag[:3, 3])
-        dr[k] = 0.0 if o.position_only else np.radians(rotation_angle_deg(P[:3, :3], o.T_cam_tag[:3, :3]))
-    return dp, dr
+    return _inconsistency_fn(mounts, obs)(rig)
+
+
+def _inconsistency_fn(mounts, obs: list[TagObservation]):
+    """``inconsistency`` of a rig, with the observations stacked once (Nelder-Mead
+    calls it thousands of times: one predicted pose per camera pair, then numpy)."""
+    if not obs:
+        return lambda rig: (np.zeros(0), np.zeros(0))
+    pairs = sorted({(o.cam, o.owner) for o in obs})
+    slot = {p: k for k, p in enumerate(pairs)}
+    which = np.array([slot[(o.cam, o.owner)] for o in obs])
+    measured = np.stack([o.T_cam_tag for o in obs])
+    position_only = np.array([o.position_only for o in obs])
+
+    def f(rig):
+        P = np.stack([predicted_tag_pose(rig, mounts, c, w) for c, w in pairs])[which]
+        dp = np.linalg.norm(P[:, :3, 3] - measured[:, :3, 3], axis=1)
+        dr = np.where(position_only, 0.0, np.radians(rotation_angle_deg(P[:, :3, :3], measured[:, :3, :3])))
+        return dp, dr
+
+    return f
 
 
 def nelder_mead_rig(obs: list[TagObservation], mounts: dict[str, np.ndarray], init: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -182,8 +228,10 @@ def nelder_mead_rig(obs: list[TagObservation], mounts: dict[str, np.ndarray], in
             rig[c] = base[c] @ _unpack(x[6 * k: 6 * k + 6])
         return rig
 
+    incons = _inconsistency_fn(mounts, obs)
+
     def cost(x):
-        dp, dr = inconsistency(rig_of(x), mounts, obs)
+        dp, dr = incons(rig_of(x))
         return float(np.sum(np.log1p((dp / POSITION_SCALE_M) ** 2 + (dr / ROTATION_SCALE_RAD) ** 2)))
 
     n = 6 * len(free)
@@ -286,7 +334,11 @@ def refine_rig(rig: dict[str, np.ndarray], mounts: dict[str, np.ndarray], camera
         j = 6 * len(free) + 6 * slot[b.instant]
         S[r0:r0 + n, j:j + 6] = 1
         r0 += n
-    res = least_squares(residuals, x0, jac_sparsity=S, loss="huber", f_scale=loss_scale_px, x_scale="jac", max_nfev=200)
+    # lsmr's default tolerances (1e-6) gave inexact Gauss-Newton steps: the
+    # adjustment crept for its 200 evaluations and stopped short of the minimum
+    # (9 s on a quick session); with tight ones it converges in 10-20 (1.5 s).
+    res = least_squares(residuals, x0, jac_sparsity=S, loss="huber", f_scale=loss_scale_px, x_scale="jac", max_nfev=200,
+                        tr_options={"atol": 1e-12, "btol": 1e-12})
     r, _ = unpack(res.x)
     e = res.fun.reshape(-1, 2)
     n_tag = 4 * len(obs)
@@ -307,6 +359,154 @@ def tag_reprojection_rms(rig, mounts, cameras, tag_sizes, obs: list[TagObservati
     return float(np.sqrt(np.mean(np.concatenate(e)))) if e else None
 
 
+# -- how good the rig is -----------------------------------------------------------------
+def _predicted_corners(rig, mounts, cameras, tag_sizes, pairs: list[tuple[str, str]]) -> np.ndarray:
+    """(P,8): the pixels of the four corners of ``owner``'s tag in ``cam``, per pair."""
+    out = np.empty((len(pairs), 8))
+    for k, (c, w) in enumerate(pairs):
+        T = predicted_tag_pose(rig, mounts, c, w)
+        out[k] = cameras[c].project(apriltag_object_corners(tag_sizes[w]) @ T[:3, :3].T + T[:3, 3])[0].ravel()
+    return out
+
+
+def _perturbed(T: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """T_world_cam moved by d = [position (m), rotation (rad)], both in the world
+    frame (the convention of marker_poses.csv's covariance)."""
+    U = T.copy()
+    U[:3, :3] = Rotation.from_rotvec(d[3:]).as_matrix() @ T[:3, :3]
+    U[:3, 3] = T[:3, 3] + d[:3]
+    return U
+
+
+def rig_covariances(rig, mounts, cameras, tag_sizes, obs: list[TagObservation],
+                    bias_floor_px: float = CORNER_BIAS_PX) -> tuple[dict[str, np.ndarray | None], dict]:
+    """The 6x6 covariance of [position (m), rotation (rad)] (world frame) of each
+    camera's T_world_cam, cam0's zero (it defines the world), from the
+    Gauss-Newton information of the tag-corner reprojection at ``rig``.
+
+    Why this and not the spread of per-frame estimates: the tags are static, so
+    the frames of one camera pair show the same corners again and their errors
+    are mostly common to all frames (the detector's bias on that view); the
+    spread across frames only measures the sensor noise, and the usual
+    sigma^2 (J^T J)^-1 over every view, which takes the views as independent,
+    gave position sigmas 1.5 to 30 times smaller than the true errors on
+    simulated sessions. So each camera
+    pair counts as one measurement of its 8 corner coordinates, the mean over
+    its n views, with variance bias^2 + noise^2 / n: ``noise`` is the
+    frame-to-frame scatter of the detected corners, ``bias`` the pair means'
+    residual at the solution (degrees of freedom: 8 per pair minus the 6 per
+    free camera), but at least ``bias_floor_px`` (``CORNER_BIAS_PX``: the poses
+    absorb most of a bias, so the residuals understate it). The Jacobian is
+    numerical (central differences, 12 projections per free camera and pair).
+    The body-marker views of the bundle adjustment are left out: the covariance
+    errs on the large side for it. Returns {camera: (6,6) or None when the
+    information is singular} and the noise figures used.
+    """
+    free = sorted(c for c in rig if c != "cam0")
+    pairs = sorted({(o.cam, o.owner) for o in obs})
+    measured = [np.stack([o.corners.ravel() for o in obs if (o.cam, o.owner) == p]) for p in pairs]
+    n_views = np.array([len(m) for m in measured], float)
+    dof_noise = 8 * int(np.sum(n_views - 1))
+    noise2 = sum(float(np.sum((m - m.mean(0)) ** 2)) for m in measured) / dof_noise if dof_noise else 0.0
+    mean_res = _predicted_corners(rig, mounts, cameras, tag_sizes, pairs) - np.stack([m.mean(0) for m in measured])
+    n = 6 * len(free)
+    dof_bias = max(8 * len(pairs) - n, 1)
+    bias2_measured = max(float(np.sum(mean_res ** 2)) / dof_bias - noise2 * float(np.mean(1 / n_views)), 0.0)
+    bias2 = max(bias2_measured, bias_floor_px ** 2)
+    J = np.zeros((len(pairs), 8, n))
+    for k, c in enumerate(free):
+        for a in range(6):
+            d = np.zeros(6)
+            d[a] = 1e-6
+            plus = _predicted_corners({**rig, c: _perturbed(rig[c], d)}, mounts, cameras, tag_sizes, pairs)
+            minus = _predicted_corners({**rig, c: _perturbed(rig[c], -d)}, mounts, cameras, tag_sizes, pairs)
+            J[:, :, 6 * k + a] = (plus - minus) / 2e-6
+    H = np.einsum("p,pki,pkj->ij", 1 / (bias2 + noise2 / n_views), J, J)
+    out: dict[str, np.ndarray | None] = {"cam0": np.zeros((6, 6))}
+    try:
+        cov = np.linalg.inv(H)
+        ok = np.all(np.isfinite(cov)) and np.linalg.cond(H) < 1e12
+    except np.linalg.LinAlgError:
+        ok = False
+    for k, c in enumerate(free):
+        out[c] = 0.5 * (cov[6 * k:6 * k + 6, 6 * k:6 * k + 6] + cov[6 * k:6 * k + 6, 6 * k:6 * k + 6].T) if ok else None
+    return out, {"method": "tag-corner Gauss-Newton information, one measurement per camera pair (bias^2 + noise^2 / views)",
+                 "corner_noise_px": float(np.sqrt(noise2)), "corner_bias_px": float(np.sqrt(bias2)),
+                 "corner_bias_measured_px": float(np.sqrt(bias2_measured)), "corner_bias_floor_px": float(bias_floor_px),
+                 "camera_pairs": len(pairs)}
+
+
+def covariance_stds(cov: np.ndarray | None) -> tuple[float | None, float | None]:
+    """(position std m, rotation std deg) of a 6x6 pose covariance: the square
+    roots of the traces of its blocks, the RMS 3-D errors it predicts."""
+    if cov is None:
+        return None, None
+    return float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))), float(np.degrees(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0))))
+
+
+def heldout_folds(obs: list[TagObservation], folds: int = HELDOUT_FOLDS) -> np.ndarray:
+    """The fold of each view: each camera pair's views in frame order, cut into
+    ``folds`` consecutive runs (the first half of the video and the second, for
+    two), so that every pair is in every fold when it has that many views."""
+    fold = np.zeros(len(obs), int)
+    by_pair: dict[tuple[str, str], list[int]] = {}
+    for k, o in enumerate(obs):
+        by_pair.setdefault((o.cam, o.owner), []).append(k)
+    for idx in by_pair.values():
+        idx.sort(key=lambda k: obs[k].frame)
+        for r, k in enumerate(idx):
+            fold[k] = r * folds // len(idx)
+    return fold
+
+
+def heldout_scores(obs: list[TagObservation], mounts, cameras, tag_sizes, body: list[BodyView] = (),
+                   folds: int = HELDOUT_FOLDS) -> dict:
+    """Nelder-Mead and the bundle adjustment judged on tag views they did not use:
+    for each fold, both are fitted on the other folds' views (Nelder-Mead from the
+    initial rig of those views, the adjustment from that Nelder-Mead rig, with
+    every body-marker view, which are not scored), and the corners of the fold's
+    views are reprojected with each. Returns the pooled held-out RMS (px) of each
+    method (None when no fold could be fitted: a camera seen in one fold only),
+    the folds fitted and the views scored."""
+    fold = heldout_folds(obs, folds)
+    sq = {METHOD_NM: [], METHOD_BA: []}
+    fitted = []
+    names = set(mounts)
+    for f in range(folds):
+        train = [o for o, g in zip(obs, fold) if g != f]
+        test = [o for o, g in zip(obs, fold) if g == f]
+        # as the whole rig's: the initial rig from the views whose orientation is trusted, if they reach every camera
+        start = initial_rig([o for o in train if not o.position_only], mounts)
+        if set(start) != names:
+            start = initial_rig(train, mounts)
+        if not test or set(start) != names:
+            continue
+        nm = nelder_mead_rig(train, mounts, start)
+        ba, _ = refine_rig(nm, mounts, cameras, tag_sizes, train, body)
+        for method, r in ((METHOD_NM, nm), (METHOD_BA, ba)):
+            pairs = sorted({(o.cam, o.owner) for o in test})
+            pred = dict(zip(pairs, _predicted_corners(r, mounts, cameras, tag_sizes, pairs)))
+            sq[method] += [np.sum((pred[(o.cam, o.owner)].reshape(4, 2) - o.corners) ** 2, 1) for o in test]
+        fitted.append(f)
+    rms = {m: float(np.sqrt(np.mean(np.concatenate(v)))) if v else None for m, v in sq.items()}
+    return {"heldout_px_rms": rms, "folds": folds, "folds_fitted": len(fitted),
+            "heldout_views": int(sum(np.sum(fold == f) for f in fitted))}
+
+
+def select_method(scores: dict, tolerance: float = HELDOUT_TOLERANCE) -> tuple[str, str | None]:
+    """The method to keep from ``heldout_scores`` and the warning to give, if any:
+    the bundle adjustment unless its held-out RMS is more than ``tolerance``
+    (a fraction) above Nelder-Mead's."""
+    nm, ba = scores["heldout_px_rms"][METHOD_NM], scores["heldout_px_rms"][METHOD_BA]
+    if nm is None or ba is None:
+        return METHOD_BA, ("calibrate-rig: the bundle adjustment could not be checked on held-out tag views (a camera "
+                           "pair is seen in too few frames to split them); it is kept unchecked")
+    if ba > nm * (1 + tolerance):
+        return METHOD_NM, (f"calibrate-rig: the bundle adjustment was rejected: on held-out tag views it reprojects "
+                           f"the corners to {ba:.3f} px RMS, Nelder-Mead to {nm:.3f} px; rig.json holds the Nelder-Mead rig")
+    return METHOD_BA, None
+
+
 # -- the stage -------------------------------------------------------------------------
 @dataclass
 class RigResult:
@@ -317,6 +517,11 @@ class RigResult:
     refine: dict | None = None
     body_detections: dict | None = None  # with refine: the body markers found, for run_localize
     outputs: list[Path] = field(default_factory=list)
+    method: str = METHOD_NM  # the estimate kept: METHOD_NM or METHOD_BA
+    covariances: dict[str, np.ndarray | None] = field(default_factory=dict)  # 6x6 [position m, rotation rad], world frame
+    uncertainty: dict | None = None  # the noise figures behind the covariances (rig_covariances)
+    selection: dict | None = None  # with refine: the held-out comparison (heldout_scores) and the method kept
+    warnings: list[str] = field(default_factory=list)  # for the user: e.g. the bundle adjustment was rejected
 
 
 def detect_tags(session: Session, n_frames: int = 60, progress: ProgressFn = no_progress) -> tuple[list[TagObservation], dict, dict]:
@@ -353,6 +558,7 @@ def detect_tags(session: Session, n_frames: int = 60, progress: ProgressFn = no_
                     if owner is None or owner == name:
                         continue
                     known[tag_id] = corners
+                    corners = corners - APRILTAG_PIXEL_OFFSET  # into the camera models' pixel convention
                     # Edge-fitted corners, on tags big enough for it (cells of 7 px
                     # or more): with 8.4-px cells (20 cm at 2.1 m, f = 700 px)
                     # they cut the rig error several times; with 5-px cells
@@ -411,12 +617,26 @@ def run_calibrate_rig(session_path: str | Path, refine: bool = False, n_frames: 
     rig = nelder_mead_rig(obs, mounts, init)
     cams = {n: session.external_camera(n) for n in cfg.external_cameras}
     sizes = {n: c.tag.size_m for n, c in cfg.external_cameras.items()}
-    summary = body_detections = None
+    summary = body_detections = selection = None
+    method, warnings = METHOD_NM, []
     if refine:
         from .localize import shared_body_views
 
         body, body_detections = shared_body_views(session, rig, progress)
-        rig, summary = refine_rig(rig, mounts, cams, sizes, obs, body)
+        ba, summary = refine_rig(rig, mounts, cams, sizes, obs, body)
+        # Never a rig worse than Nelder-Mead's without saying so: both methods
+        # refitted without one fold of the tag views and scored on it.
+        progress("calibrate-rig: held-out check", 0, 1)
+        selection = heldout_scores(obs, mounts, cams, sizes, body)
+        method, warning = select_method(selection)
+        progress("calibrate-rig: held-out check", 1, 1)
+        selection = {"kept": method, "rule": f"the bundle adjustment unless its held-out tag-corner RMS is more than "
+                     f"{HELDOUT_TOLERANCE:.0%} above Nelder-Mead's", "tolerance": HELDOUT_TOLERANCE, **selection}
+        if warning:
+            warnings.append(warning)
+        if method == METHOD_BA:
+            rig = ba
+    covariances, uncertainty = rig_covariances(rig, mounts, cams, sizes, obs)
     dp, dr = inconsistency(rig, mounts, obs)
     residuals = {}
     po = np.array([o.position_only for o in obs])
@@ -431,9 +651,12 @@ def run_calibrate_rig(session_path: str | Path, refine: bool = False, n_frames: 
             "position_only_views": int((m & po).sum()),
             "tag_reprojection_px_rms": tag_reprojection_rms(rig, mounts, cams, sizes, obs, name),
         }
-    result = RigResult(rig, residuals, obs, rejected, summary, body_detections)
+    result = RigResult(rig, residuals, obs, rejected, summary, body_detections, method=method, covariances=covariances,
+                       uncertainty=uncertainty, selection=selection, warnings=warnings)
     path = session.output / "rig.json"
     formats.write_rig_json(path, {n: (rig[n], None, residuals[n]) for n in cfg.external_cameras},
-                           method="nelder-mead + bundle adjustment" if refine else "nelder-mead", refine=summary)
+                           covariances={n: covariances.get(n) for n in cfg.external_cameras},
+                           method="nelder-mead + bundle adjustment" if method == METHOD_BA else "nelder-mead",
+                           refine=summary, selection=selection, uncertainty=uncertainty)
     result.outputs.append(path)
     return result

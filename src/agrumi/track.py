@@ -129,6 +129,22 @@ def camera_poses(marker_poses: dict, cam: str) -> CameraPoses:
     return CameraPoses(d["t"][ok], p, R, d["cov"][ok], d["n_markers"][ok])
 
 
+def with_rig_uncertainty(c: CameraPoses, rig_cov: np.ndarray | None, T_world_cam: np.ndarray | None) -> CameraPoses:
+    """A camera's poses with its place in the rig's uncertainty added
+    (``rig.json``'s ``cov_6x6``, world-frame perturbations): a rig rotation
+    error dtheta moves a pose r from the camera by -[r]x dtheta and turns it
+    by dtheta. The error is the same for every pose of the camera, which a
+    per-pose covariance cannot say; it makes the filter trust a poorly placed
+    camera less than a well placed one, which is what matters."""
+    if rig_cov is None or T_world_cam is None or not len(c.t) or not np.any(rig_cov):
+        return c
+    r = c.p - T_world_cam[:3, 3]
+    J = np.tile(np.eye(6), (len(c.t), 1, 1))
+    J[:, 0:3, 3:6] = -np.array([[np.zeros(len(r)), -r[:, 2], r[:, 1]], [r[:, 2], np.zeros(len(r)), -r[:, 0]],
+                                [-r[:, 1], r[:, 0], np.zeros(len(r))]]).transpose(2, 0, 1)
+    return dataclasses.replace(c, cov=c.cov + J @ rig_cov @ np.swapaxes(J, 1, 2))
+
+
 def ambiguous_poses(marker_poses: dict, cam: str) -> AmbiguousPoses:
     """A camera's ambiguous frames that have both solutions (marker_poses.csv's alt_* columns)."""
     d = marker_poses[cam]
@@ -203,7 +219,11 @@ def load_track_inputs(session_path: str | Path, max_imu_gap_s: float = 0.1) -> T
     with VideoReader(session.path(session.config.onboard.video)) as r:
         frame_times = np.arange(len(r.index().pts)) / r.fps  # packets only, nothing decoded
     nz = imu_cfg.noise
-    return TrackInputs(session, load_imu(session, max_imu_gap_s), {c: camera_poses(marker_poses, c) for c in sorted(marker_poses)},
+    rig_path = session.output / "rig.json"
+    rig_cov = formats.read_rig_covariances(rig_path) if rig_path.is_file() else {}
+    cameras = {c: with_rig_uncertainty(camera_poses(marker_poses, c), rig_cov.get(c), formats.read_rig_json(rig_path)[c][0]
+                                       if rig_cov.get(c) is not None else None) for c in sorted(marker_poses)}
+    return TrackInputs(session, load_imu(session, max_imu_gap_s), cameras,
                        imu_cfg.T_imu_cam.as_matrix(),
                        NoiseModel(nz.gyro_noise_density, nz.accel_noise_density, nz.gyro_random_walk, nz.accel_random_walk),
                        frame_times, video_rotation(session, len(frame_times)),
