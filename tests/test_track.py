@@ -258,9 +258,10 @@ def test_local_minima_are_separated_and_ordered():
 
 def test_repeated_motion_does_not_fool_the_camera_clock():
     """Harvesting repeats: a camera 3.21 s late on a gyro that twists the same
-    way every 2 s (plus a little variety) is found among the rates' near-equal
-    minima by the gyro attitude, with a margin; on exactly periodic motion
-    the margin says the choice is ambiguous."""
+    way every 2 s (plus a little variety), started long before the IMU, is
+    found among the rates' near-equal minima by the gyro attitude, with a
+    margin; on exactly periodic motion the margin says the choice is
+    ambiguous."""
     from scipy.spatial.transform import Rotation
 
     from agrumi.clocksync import AMBIGUOUS_MARGIN, CameraPoses, camera_offset
@@ -281,8 +282,10 @@ def test_repeated_motion_does_not_fool_the_camera_clock():
         for k in range(len(t_g) - 1):
             R[k + 1] = R[k] @ steps[k]
         d_true = 3.21  # IMU time - camera time
-        t_cam = np.arange(0.5, 26, 1 / 30)
-        idx = np.searchsorted(t_g, t_cam + d_true)
+        # the camera was started 11 s before the IMU: a third of its poses
+        # fall before the IMU's first sample (they show whatever it saw then)
+        t_cam = np.arange(-11.0, 26, 1 / 30)
+        idx = np.clip(np.searchsorted(t_g, t_cam + d_true), 0, len(t_g) - 1)
         noise = Rotation.from_rotvec(rng.normal(0, np.radians(0.3), (len(t_cam), 3))).as_matrix()
         cov = np.tile(np.diag([1e-6] * 3 + [np.radians(0.3) ** 2] * 3), (len(t_cam), 1, 1))
         cam = CameraPoses(t_cam, np.zeros((len(t_cam), 3)), R[idx] @ noise, cov, np.full(len(t_cam), 2))

@@ -48,6 +48,9 @@ N_CANDIDATES, CANDIDATE_SEPARATION_S = 5, 0.05
 AMBIGUOUS_MARGIN = 1.5
 #: a camera needs this many poses to be timed by the attitude
 MIN_POSES = 30
+#: a candidate offset must keep this share of the best one's rates or poses
+#: over the IMU's span
+MIN_COVER = 0.5
 #: frames with two or more body markers for rates from those alone; with
 #: fewer, the single-marker poses give the rates too
 MIN_RATE_FRAMES = 40
@@ -131,9 +134,11 @@ class RateMatch:
         cover = np.array([m.sum() for m in masks])
         cost = np.full(len(grid), np.inf)
         for k, (o, m) in enumerate(zip(grid, masks)):
-            # only shifts that keep nearly all the rates over the IMU: a shift
-            # that keeps a few can match them by chance
-            if cover[k] < max(20, 0.9 * cover.max()):
+            # only shifts that keep half the rates over the IMU or more: a
+            # shift that keeps a few can match them by chance, and a camera
+            # started seconds before the on-board one has rates beyond the
+            # IMU's span at its true offset (at 0.9 the truth was excluded)
+            if cover[k] < max(20, MIN_COVER * cover.max()):
                 continue
             r = self.mean_gyro(o, m) - self.rate[m]
             sq = np.sum((r - np.median(r, axis=0)) ** 2, axis=1)
@@ -437,10 +442,10 @@ def camera_offset(imu: ImuSamples, cam: CameraPoses, R_imu_cam: np.ndarray, cent
         score, n = attitude_score(gyro_attitude(imu.t, imu.gyro, bias), cam.t, R_wg, rot_var, est.offset_s)
         scored.append((score, n, est, bias))
     n_max = max(n for _, n, _, _ in scored)
-    # a candidate that leaves many poses off the IMU's span fits the rest by chance
-    scored = sorted(scored, key=lambda x: (x[1] < 0.8 * n_max, x[0]))
+    # a candidate that leaves most poses off the IMU's span fits the rest by chance
+    scored = sorted(scored, key=lambda x: (x[1] < MIN_COVER * n_max, x[0]))
     best = scored[0]
-    runner = next((s for s in scored[1:] if s[1] >= 0.8 * n_max), None)
+    runner = next((s for s in scored[1:] if s[1] >= MIN_COVER * n_max), None)
     return {"estimate": best[2], "bias": best[3], "margin": _margin(best[0], runner[0] if runner else None),
             "candidates": [(float(s[2].offset_s), float(s[0])) for s in scored],
             "rates_from": "two-or-more-marker frames" if use is multi else "every pose (few two-marker frames)"}
