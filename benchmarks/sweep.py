@@ -17,7 +17,7 @@ It prints each session's row, then the distributions (median, p90, worst), the
 share of sessions within each target, and writes everything to a JSON.
 
     python benchmarks/sweep.py [--quick 20] [--paper 10] [--variants 5] [--seed0 100]
-                               [--jobs 1] [--json sweep.json] [--keep DIR]
+                               [--jobs 1] [--json sweep.json] [--keep DIR [--reuse]]
 
 The default seeds start at 100, away from the tests' fixed seeds.
 """
@@ -53,7 +53,7 @@ TARGET_RMSE_M = {"paper": 0.003, "occlusion": 0.003, "quick": 0.005}
 OK_MAX_TRUE_RMSE_M = 0.01
 
 
-def run_one(variant: str, seed: int, root: Path, keep: bool) -> dict:
+def run_one(variant: str, seed: int, root: Path, keep: bool, reuse: bool = False) -> dict:
     """Simulate one session, run the chain on it, score it against its truth."""
     from agrumi.config import load_session
     from agrumi.evaluation import rig_errors, trajectory_errors
@@ -70,8 +70,9 @@ def run_one(variant: str, seed: int, root: Path, keep: bool) -> dict:
     times = {}
     try:
         t0 = time.perf_counter()
-        simulate(d, preset, seed=seed, overwrite=True, **kw)
-        times["simulate"] = time.perf_counter() - t0
+        if not (reuse and (d / "groundtruth/events.json").is_file()):
+            simulate(d, preset, seed=seed, overwrite=True, **kw)
+            times["simulate"] = time.perf_counter() - t0
         s = load_session(d)
         truth_tasks = read_json(d / "groundtruth/events.json")["tasks"]
         for name, fn in (("segment", lambda: run_segment(d)), ("calibrate-rig", lambda: run_calibrate_rig(d)),
@@ -194,6 +195,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=1, help="sessions at once (each stage already uses every core)")
     ap.add_argument("--json", type=Path, default=Path("sweep.json"))
     ap.add_argument("--keep", type=Path, default=None, help="keep the sessions in this folder")
+    ap.add_argument("--reuse", action="store_true", help="with --keep: sessions already simulated there are not rendered again")
     a = ap.parse_args()
     counts = {"quick": a.quick, "paper": a.paper, **{v: a.variants for v in ("occlusion", "cameras3", "dropout", "storage-occluded")}}
     jobs = [(v, a.seed0 + k) for v, n in counts.items() if a.only is None or v in a.only for k in range(n)]
@@ -206,7 +208,7 @@ def main() -> None:
     rows = []
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
-        for row in pool.map(run_one, *zip(*jobs), [root] * len(jobs), [a.keep is not None] * len(jobs)):
+        for row in pool.map(run_one, *zip(*jobs), [root] * len(jobs), [a.keep is not None] * len(jobs), [a.reuse] * len(jobs)):
             rows.append(row)
             print(fmt_row(row), flush=True)
             a.json.write_text(json.dumps({"rows": rows}, indent=1))

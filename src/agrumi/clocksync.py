@@ -48,9 +48,10 @@ N_CANDIDATES, CANDIDATE_SEPARATION_S = 5, 0.05
 AMBIGUOUS_MARGIN = 1.5
 #: a camera needs this many poses to be timed by the attitude
 MIN_POSES = 30
-#: a candidate offset must keep this share of the best one's rates or poses
-#: over the IMU's span
+#: a candidate offset must keep this share of the best one's poses over the IMU's span
 MIN_COVER = 0.5
+#: and, in the rates' search, this share of the most motion any shift keeps
+MIN_MOTION_COVER = 0.8
 #: frames with two or more body markers for rates from those alone; with
 #: fewer, the single-marker poses give the rates too
 MIN_RATE_FRAMES = 40
@@ -131,14 +132,17 @@ class RateMatch:
         favours shifts that put the gyro's fastest twists under any rotation,
         and a squared loss lets one flipped pose pick the shift."""
         masks = [self.inside(o) for o in grid]
-        cover = np.array([m.sum() for m in masks])
+        # what a shift keeps over the IMU, counted by motion (squared rate):
+        # a shift that keeps little of it can match by chance (stillness
+        # matches stillness), and counting rates instead either excluded the
+        # truth for a camera started seconds early (rates of its still start
+        # fell off the IMU) or let shifts near the search's edge win
+        energy = np.sum(self.rate ** 2, axis=1)
+        cover = np.array([energy[m].sum() for m in masks])
+        count = np.array([m.sum() for m in masks])
         cost = np.full(len(grid), np.inf)
         for k, (o, m) in enumerate(zip(grid, masks)):
-            # only shifts that keep half the rates over the IMU or more: a
-            # shift that keeps a few can match them by chance, and a camera
-            # started seconds before the on-board one has rates beyond the
-            # IMU's span at its true offset (at 0.9 the truth was excluded)
-            if cover[k] < max(20, MIN_COVER * cover.max()):
+            if count[k] < 20 or cover[k] < MIN_MOTION_COVER * cover.max():
                 continue
             r = self.mean_gyro(o, m) - self.rate[m]
             sq = np.sum((r - np.median(r, axis=0)) ** 2, axis=1)
