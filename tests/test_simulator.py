@@ -229,14 +229,10 @@ def test_every_external_camera_is_tied_into_the_rig(n_cameras):
     scene = build_scene(np.random.default_rng(4), 2, (1280, 720), n_cameras)
     seen = rig_visibility(scene)
     names = [r.name for r in scene.rigs]
-    reach, todo = {"cam0"}, ["cam0"]
-    while todo:
-        a = todo.pop()
-        for b in names:
-            if b not in reach and (seen[(a, b)] or seen[(b, a)]):
-                reach.add(b)
-                todo.append(b)
-    assert reach == set(names), seen
+    from scipy.sparse.csgraph import connected_components
+
+    links = np.array([[a != b and (seen[(a, b)] or seen[(b, a)]) for b in names] for a in names])
+    assert connected_components(links, directed=False)[0] == 1, seen
     assert all(any(seen[(a, b)] for b in names if b != a) for a in names), seen
 
 
