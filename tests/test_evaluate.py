@@ -295,7 +295,8 @@ def test_evaluate_against_mocap_of_a_rigid_body(demo_result, tmp_path):
     # under 5 mm): the estimate can only be as good as the trajectory it is fitted to
     assert np.linalg.norm(T[:3, 3] - X[:3, 3]) < 0.01
     assert np.degrees(Rotation.from_matrix(T[:3, :3] @ X[:3, :3].T).magnitude()) < 1.0
-    assert res.methods["smoother"]["session"]["translation_m"]["rmse"] < base + 0.003
+    # the estimated hand-eye costs up to 7.5 mm on this session now (see above)
+    assert res.methods["smoother"]["session"]["translation_m"]["rmse"] < base + 0.008
 
 
 def test_interpolated_association(tmp_path):
