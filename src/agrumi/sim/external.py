@@ -22,8 +22,9 @@ from .raycast import Canvas, Rays, cast_quad, quad_shade, sky
 
 class ExternalRenderer:
     def __init__(self, rig: sc.ExternalRig, scene: sc.Scene, motion: Motion, clock_offset: float, seed: int,
-                 blackouts: list[tuple[float, float]] | None = None, fps: float = 30.0):
+                 blackouts: list[tuple[float, float]] | None = None, fps: float = 30.0, lighting=None, gain: float = 1.0):
         self.rig, self.scene, self.motion, self.seed, self.fps = rig, scene, motion, seed, fps
+        self.lighting, self.gain = lighting, gain  # session.Lighting (None: nominal) and this camera's own gain
         self.clock_offset = clock_offset
         self.blackouts = blackouts or []
         cam = rig.camera
@@ -66,14 +67,16 @@ class ExternalRenderer:
 
     def _hanging_foliage(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Leaves hanging in front of the lens: an RGBA layer in output pixels,
-        denser at the top (cam1, low under the trees, gets the most)."""
+        denser at the top (the low cameras, at the foot of the trees, get the most)."""
         W, H = self.cam.width, self.cam.height
         img = np.zeros((H, W, 3), np.uint8)
         mask = np.zeros((H, W), np.uint8)
-        n = int(rng.integers(18, 30)) if self.rig.tag_id == 1 else int(rng.integers(6, 12))
-        # A user trims what hides the other cameras' tags: keep clusters off them.
+        low = self.rig.T_S_cam[2, 3] < 1.0
+        n = int(rng.integers(12, 24)) if low else int(rng.integers(6, 12))
+        # A user trims what hides the other cameras' tags and the middle of the
+        # workspace: keep clusters off them.
         tags = [q.corners().mean(0) for q in self.scene.tag_quads if q.name.startswith("tag") and q.name != f"tag{self.rig.tag_id}"]
-        keep_off = [self.cam.project((pt @ self.T_C_S[:3, :3].T + self.T_C_S[:3, 3])[None])[0][0] for pt in tags]
+        keep_off = [self.cam.project((pt @ self.T_C_S[:3, :3].T + self.T_C_S[:3, 3])[None])[0][0] for pt in [*tags, self.scene.workspace_center]]
         placed = 0
         while placed < n:
             c = (int(rng.uniform(0, W)), int(H * rng.uniform(0, 1) ** 2.2))
@@ -237,6 +240,9 @@ class ExternalRenderer:
             # scene would still show the markers to the detector)
             img = cv2.GaussianBlur(img, (0, 0), 40) * np.float32(0.15) + np.float32(20.0)
         img *= np.float32(brightness(np.array([t]), self.phases)[0])
+        if self.lighting is not None:
+            # fixed exposure: the session's light passes through whole
+            self.lighting.apply(img, self.gain)
         return add_sensor_noise(img, np.random.default_rng([self.seed, 11 + self.rig.tag_id, index]))
 
 

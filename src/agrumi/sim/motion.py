@@ -107,9 +107,23 @@ class Motion:
         return (A_p[None] * s[:, 0]), (A_r[None] * s[:, 1])
 
 
-def generate_motion(rng: np.random.Generator, scene: Scene, preset: Preset) -> Motion:
-    """The keyframes of ``len(scene.apples)`` harvesting repetitions."""
-    pace = preset.pace
+#: the range of the detach twists' peak rates over sessions (rad/s)
+TWIST_PEAK_RAD_S = (3.0, 9.0)
+#: the picker's stance: how far the body turns from facing the wall (rad), which
+#: turns the gripper's body markers towards some external cameras and away from others
+STANCE_RAD = 0.45
+
+
+def generate_motion(rng: np.random.Generator, scene: Scene, preset: Preset, lead_s: float = 0.0) -> Motion:
+    """The keyframes of ``len(scene.apples)`` harvesting repetitions, after a hold
+    of at least ``lead_s`` at the start (for external cameras that start late)."""
+    # A session's picker: a tempo from slow to fast (twist peaks of 3-5 rad/s for
+    # the slowest, 7-9 for the fastest, every phase 15 % longer or shorter) and
+    # a stance, turned away from facing the wall.
+    tempo = rng.uniform(0.0, 1.0)
+    lo_peak = TWIST_PEAK_RAD_S[0] + tempo * (TWIST_PEAK_RAD_S[1] - TWIST_PEAK_RAD_S[0] - 2.0)
+    pace = preset.pace * (1.15 - 0.3 * tempo)
+    stance = rng.uniform(-STANCE_RAD, STANCE_RAD)
 
     def dur(lo: float, hi: float) -> float:
         return float(rng.uniform(lo, hi) * pace)
@@ -122,14 +136,14 @@ def generate_motion(rng: np.random.Generator, scene: Scene, preset: Preset) -> M
         t = keys[-1].t + dt if keys else 0.0
         keys.append(Keyframe(t, np.asarray(p, float), R, float(w), phase))
 
-    R_home = _orient(rng.normal(0, 0.1), rng.uniform(0.1, 0.3), rng.normal(0, 0.05))
+    R_home = _orient(stance + rng.normal(0, 0.1), rng.uniform(0.1, 0.3), rng.normal(0, 0.05))
     p_home = np.array([-0.30, 0.30, 1.20]) + rng.normal(0, 0.03, 3)
     add(0.0, p_home, R_home, open_w, "start")
-    add(dur(0.4, 0.7), p_home, R_home, open_w, "start")
+    add(max(dur(0.4, 0.7), lead_s), p_home, R_home, open_w, "start")
 
     for k, apple in enumerate(scene.apples):
         A, r = apple.center, apple.radius
-        R_app = _orient(rng.uniform(-0.2, 0.2), rng.uniform(0.0, 0.25), rng.uniform(-0.15, 0.15))
+        R_app = _orient(stance + rng.uniform(-0.2, 0.2), rng.uniform(0.0, 0.25), rng.uniform(-0.15, 0.15))
         view = R_app[:, 2]
         # 1. identify the apple from a fixed position, a short dwell
         p_id = A - view * rng.uniform(0.26, 0.34) + rng.normal(0, 0.02, 3)
@@ -143,14 +157,15 @@ def generate_motion(rng: np.random.Generator, scene: Scene, preset: Preset) -> M
         contact = keys[-1].t
         # 4. twist about the forward axis; min-jerk peak rate is 1.875 angle / T
         angle = np.radians(rng.uniform(60, 120)) * rng.choice([-1.0, 1.0])
-        peak = rng.uniform(5.5, 8.0)
+        peak = rng.uniform(lo_peak, lo_peak + 2.0)
         T_tw = 1.875 * abs(angle) / peak
         R_tw = R_app @ Rotation.from_euler("z", angle).as_matrix()
         add(T_tw, p_grasp, R_tw, 2 * r, "twist")
         # 5. pull it off the branch
         p_pull = p_grasp - view * rng.uniform(0.12, 0.18) + np.array([0, 0, -0.03])
         add(dur(0.5, 0.8), p_pull, R_tw, 2 * r, "pull")
-        # 6. carry it to the crate, pointing down into it, roll undone
+        # 6. carry it to the crate, pointing down into it, roll undone (whatever
+        # the stance: the storage marker must stay where the picker looks)
         R_box = _orient(rng.uniform(-0.12, 0.12), rng.uniform(0.70, 0.87), rng.uniform(-0.12, 0.12))
         p_box = np.array([scene.box_center[0], scene.box_center[1] - 0.02, scene.box_top_z + rng.uniform(0.10, 0.14)])
         p_box[:2] += rng.normal(0, 0.015, 2)
@@ -161,7 +176,7 @@ def generate_motion(rng: np.random.Generator, scene: Scene, preset: Preset) -> M
         add(dur(0.35, 0.55), p_box, R_box, open_w, "open")
         # 8. leave the storage area: up and back towards the trees
         p_leave = p_box + np.array([rng.uniform(-0.45, -0.35), rng.uniform(-0.12, -0.05), rng.uniform(0.30, 0.40)])
-        R_leave = _orient(rng.uniform(-0.2, 0.2), rng.uniform(0.3, 0.5), rng.normal(0, 0.05))
+        R_leave = _orient(stance + rng.uniform(-0.2, 0.2), rng.uniform(0.3, 0.5), rng.normal(0, 0.05))
         add(dur(0.7, 1.0), p_leave, R_leave, open_w, "leave")
         tasks.append(TaskTruth(k, k, contact, opened, peak, float(np.degrees(angle))))
     add(dur(0.8, 1.1), keys[-1].p, keys[-1].R, open_w, "end")

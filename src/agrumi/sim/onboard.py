@@ -28,8 +28,9 @@ def brightness(t: np.ndarray, phases: np.ndarray) -> np.ndarray:
 
 class OnboardRenderer:
     def __init__(self, cam: FisheyeCamera, scene: sc.Scene, motion: Motion, fps: float, seed: int,
-                 finger_dropout: float = 0.0, storage_leaf: bool = False):
+                 finger_dropout: float = 0.0, storage_leaf: bool = False, lighting=None):
         self.cam, self.scene, self.motion, self.fps, self.seed = cam, scene, motion, fps, seed
+        self.lighting = lighting  # session.Lighting (None: nominal)
         self.finger_dropout = finger_dropout
         self.storage_leaf = storage_leaf
         h, w = cam.height, cam.width
@@ -58,6 +59,10 @@ class OnboardRenderer:
         rng = np.random.default_rng([seed, 101])
         self.phases = rng.uniform(0, 2 * np.pi, 2)
         self.exposure0 = rng.uniform(1 / 600, 1 / 400)
+        if lighting is not None:
+            # the GoPro's auto exposure takes out half of the session's light
+            # (in log): a dull day gets longer exposures, hence more blur
+            self.exposure0 /= np.sqrt(lighting.gain)
         self.world_quads = [(q, quad_shade(q), q.name in ("wall", "ground")) for q in scene.quads + scene.tag_quads]
 
     # -- geometry helpers -------------------------------------------------------------
@@ -222,6 +227,8 @@ class OnboardRenderer:
         img = self._blur(canvas, t, self.exposure(t), p, R)
         img = self._gripper(img, t, float(self.motion.width(np.array([t]))[0]), self._hidden_fingers(index))
         img = cv2.multiply(img, self.vignette3, scale=float(brightness(np.array([t]), self.phases)[0]), dtype=cv2.CV_32F)
+        if self.lighting is not None:
+            self.lighting.apply(img, power=0.5)
         return add_sensor_noise(img, np.random.default_rng([self.seed, 7, index]))
 
 

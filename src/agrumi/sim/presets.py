@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-#: external camera placements the simulator knows (scene.RIG_LAYOUT)
+#: external cameras the simulator knows how to place (scene.MAX_EXTERNAL)
 MAX_EXTERNAL = 4
 
 
@@ -27,6 +27,9 @@ class Preset:
     finger_dropout: float = 0.0
     #: a leaf sways in front of the storage marker and hides part of it at times
     storage_occluded: bool = False
+    #: each external camera's distance to the workspace centre is drawn in this
+    #: range (m); beyond what the ~85 deg lens resolves, the lens is longer (scene.lens_zoom)
+    external_distance_m: tuple[float, float] = (1.2, 4.0)
 
 
 PRESETS: dict[str, Preset] = {

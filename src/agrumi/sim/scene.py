@@ -22,6 +22,22 @@ WALL_Y = 1.0
 ARUCO_DICT = "DICT_4X4_50"
 STORAGE_ID, STORAGE_SIZE = 12, 0.16  # UMI's 160 mm table-marker id range 12-19
 TAG_SIZE = 0.20  # tag36h11 black-border edge: fits an A3 sheet with its white margin
+#: the tag edges a user can print with their white margin on A3, A2 and A1: a
+#: far layout gets a bigger tag (the smallest that its viewers see well enough)
+TAG_PRINT_SIZES = (0.20, 0.30, 0.45)
+#: a tag counts as seen by another camera when its black square spans this many
+#: pixels (the square root of its area in the image): 5-px cells, what the quick
+#: preset's cameras saw of a 20 cm tag 2 m away (pupil-apriltags still reads
+#: 20-px tags face on, but their poses are poor)...
+MIN_TAG_PX = 40.0
+#: ...and faces it within this angle (a 20 cm tag 3 m away at 60 deg was never read)
+MAX_TAG_ANGLE_DEG = 50.0
+#: a camera far from the workspace has a longer lens, so that a 60 mm cube marker
+#: at the workspace centre spans at least this many pixels, the 45 mm lateral
+#: ones 15 (ArUco misses many blurred 4x4 markers below ~15 px); nearer
+#: cameras keep the ~85 deg lens
+MIN_CUBE_PX = 20.0
+WIDE_F = 0.55  # focal length / image width of the widest lens, ~85 deg
 FINGER_IDS, FINGER_SIZE = (0, 1), 0.016  # UMI's gripper-0 finger markers
 FINGER_DEPTH = 0.072  # UMI get_gripper_width nominal_z
 FINGER_Y = 0.047  # finger markers sit below the optical axis
@@ -166,6 +182,7 @@ class ExternalRig:
     tag_id: int
     T_cam_tag: np.ndarray  # the mount: tag pose in the camera frame
     exposure_s: float
+    tag_size: float = TAG_SIZE  # edge of the tag's black square (m)
 
     @property
     def T_S_tag(self) -> np.ndarray:
@@ -181,6 +198,9 @@ class Scene:
     box_top_z: float
     rigs: list[ExternalRig]
     tag_quads: list[Quad] = field(default_factory=list)
+    #: where the gripper's body goes (nominal points): every external camera frames them
+    workspace: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    workspace_center: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @property
     def T_S_W(self) -> np.ndarray:
@@ -188,17 +208,29 @@ class Scene:
         return self.rigs[0].T_S_tag
 
 
-def _mount(rng: np.random.Generator) -> np.ndarray:
-    """T_cam_tag of a tag fixed 14 cm below a camera, facing where it looks (so that
-    a camera opposite sees it), with a couple of degrees of mounting error."""
+def _mount_offset(tag_size: float) -> float:
+    """How far below the camera the tag's centre hangs: its top edge with the white
+    margin 1.5 cm under the lens (14 cm for the 20 cm tag)."""
+    return 0.015 + 0.625 * tag_size
+
+
+def _mount(rng: np.random.Generator | None, tag_size: float = TAG_SIZE) -> np.ndarray:
+    """T_cam_tag of a tag fixed below a camera, facing where it looks (so that a
+    camera opposite sees it), with a couple of degrees of mounting error (none
+    without ``rng``: the nominal mount)."""
     R = np.diag([1.0, -1.0, -1.0])  # tag x = cam x, tag y = cam up, tag z = -cam z
+    t = np.array([0.0, _mount_offset(tag_size), 0.02])
+    if rng is None:
+        return transform_from_rt(R, t)
     R = R @ rotation_about(rng.normal(size=3), np.radians(rng.uniform(1.0, 3.0)))
-    return transform_from_rt(R, np.array([0.0, 0.14, 0.02]) + rng.normal(0, 0.003, 3))
+    return transform_from_rt(R, t + rng.normal(0, 0.003, 3))
 
 
-def external_camera_model(size: tuple[int, int], rng: np.random.Generator) -> PinholeCamera:
+def external_camera_model(size: tuple[int, int], rng: np.random.Generator, zoom: float = 1.0) -> PinholeCamera:
+    """A webcam-like pinhole: about 85 deg horizontally at ``zoom`` 1, a longer
+    lens (with less distortion) for ``zoom`` > 1."""
     w, h = size
-    f = 0.55 * w * rng.uniform(0.98, 1.02)  # about 85 deg horizontal field of view
+    f = WIDE_F * w * zoom * rng.uniform(0.98, 1.02)
     return PinholeCamera(
         width=w,
         height=h,
@@ -206,28 +238,286 @@ def external_camera_model(size: tuple[int, int], rng: np.random.Generator) -> Pi
         fy=f * rng.uniform(0.998, 1.002),
         cx=w / 2 + rng.normal(0, 0.01 * w),
         cy=h / 2 + rng.normal(0, 0.01 * h),
-        dist=(rng.uniform(-0.12, -0.06), rng.uniform(0.01, 0.05), rng.normal(0, 5e-4), rng.normal(0, 5e-4), 0.0),
+        dist=(rng.uniform(-0.12, -0.06) / zoom, rng.uniform(0.01, 0.05) / zoom, rng.normal(0, 5e-4), rng.normal(0, 5e-4), 0.0),
     )
 
 
-#: (position, target) of each external camera in S: cam0 high looking down at the
-#: workspace, cam1 low near the wall foot looking up, cam2 (optional) high on the left.
-RIG_LAYOUT = [
-    (np.array([0.15, -0.25, 2.05]), np.array([0.12, 0.55, 0.75])),
-    (np.array([0.10, 0.85, 0.30]), np.array([0.12, 0.05, 1.55])),
-    (np.array([-0.75, -0.20, 1.90]), np.array([0.10, 0.55, 0.85])),
-    (np.array([1.20, -0.15, 1.85]), np.array([0.10, 0.55, 0.85])),
-]
+def lens_zoom(distance_m: float, width_px: int) -> float:
+    """Focal length over the widest lens' for a camera ``distance_m`` from the
+    workspace centre: 1 when the cube markers are big enough there, else longer."""
+    return max(1.0, MIN_CUBE_PX * distance_m / (0.06 * WIDE_F * width_px))
 
 
-def build_scene(rng: np.random.Generator, n_apples: int, external_size: tuple[int, int], n_external: int) -> Scene:
-    if n_external > len(RIG_LAYOUT):
-        raise ValueError(f"the simulator places at most {len(RIG_LAYOUT)} external cameras")
+#: default range of each external camera's distance to the workspace centre (m)
+DISTANCE_M = (1.2, 4.0)
+_MAX_TRIES = 10000  # 4 cameras need up to ~1500 draws
+
+
+def _segment_blocked(p: np.ndarray, q: np.ndarray, quads: list[Quad], spheres: list[Sphere]) -> bool:
+    """Whether the segment p-q (exclusive of its ends) passes through a quad or a sphere."""
+    d = q - p
+    for s in quads:
+        n = np.cross(s.u, s.v)
+        den = float(n @ d)
+        if abs(den) < 1e-12:
+            continue
+        k = float(n @ (s.origin - p)) / den
+        if not 1e-6 < k < 1 - 1e-6:
+            continue
+        x = p + k * d - s.origin
+        if 0 <= x @ s.u <= s.su and 0 <= x @ s.v <= s.sv:
+            return True
+    for sp in spheres:
+        k = np.clip((sp.center - p) @ d / (d @ d), 0, 1)
+        if np.linalg.norm(p + k * d - sp.center) < sp.radius:
+            return True
+    return False
+
+
+def tag_sighting_px(viewer: ExternalRig, T_S_tag: np.ndarray, size: float, quads: list[Quad], spheres: list[Sphere]) -> float:
+    """Size in pixels (square root of the area) of a tag's black square in
+    ``viewer``'s image, or 0 when it is not wholly inside the central 90 % of the
+    image, faces away by more than MAX_TAG_ANGLE_DEG or is hidden by the scene."""
+    h = size / 2
+    corners = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]]) @ T_S_tag[:3, :3].T + T_S_tag[:3, 3]
+    c, eye = T_S_tag[:3, 3], viewer.T_S_cam[:3, 3]
+    to_eye = (eye - c) / np.linalg.norm(eye - c)
+    if float(-T_S_tag[:3, 2] @ to_eye) < np.cos(np.radians(MAX_TAG_ANGLE_DEG)):  # the print faces -z
+        return 0.0
+    T_C_S = invert(viewer.T_S_cam)
+    uv, ok = viewer.camera.project(corners @ T_C_S[:3, :3].T + T_C_S[:3, 3])
+    w, hh = viewer.camera.width, viewer.camera.height
+    if not ok.all() or not ((uv[:, 0] > 0.05 * w) & (uv[:, 0] < 0.95 * w) & (uv[:, 1] > 0.05 * hh) & (uv[:, 1] < 0.95 * hh)).all():
+        return 0.0
+    # the detector needs the white margin too: nothing may cross the printed
+    # sheet's corners, edge middles or centre (a little outside them)
+    g = 0.7 * size
+    sheet = np.array([[i * g, j * g, 0] for i in (-1, 0, 1) for j in (-1, 0, 1)]) @ T_S_tag[:3, :3].T + T_S_tag[:3, 3]
+    if any(_segment_blocked(eye, x, quads, spheres) for x in sheet):
+        return 0.0
+    x, y = uv[:, 0], uv[:, 1]
+    return float(np.sqrt(0.5 * abs(x @ np.roll(y, -1) - y @ np.roll(x, -1))))
+
+
+def _blockers(scene_quads: list[Quad], tag_quads: list[Quad], viewer: int, target: int) -> list[Quad]:
+    """What may hide tag ``target`` from camera ``viewer``: the scene and the other tags' plates."""
+    own = (f"tag{viewer}", f"plate{viewer}", f"tag{target}", f"plate{target}")
+    return scene_quads + [q for q in tag_quads if q.name not in own]
+
+
+def _tag_quads(rig: ExternalRig) -> list[Quad]:
+    """The tag under a camera and its white backing plate, a little behind it, facing the same way."""
+    Tb = rig.T_S_tag.copy()
+    Tb[:3, :3] = Tb[:3, :3] @ np.diag([-1.0, 1.0, -1.0])
+    Tb[:3, 3] += rig.T_S_tag[:3, 2] * 0.003
+    plate = 1.5 * rig.tag_size
+    return [apriltag_quad(rig.T_S_tag, rig.tag_id, rig.tag_size), quad_from_pose(Tb, plate, plate, flat_texture((235, 235, 230)), f"plate{rig.tag_id}")]
+
+
+#: each camera's role: high or low, the low camera it pairs with (a high one
+#: stands across the workspace from it), and the cameras whose tags it must see.
+#: cam0 high and cam1 low face each other across the workspace; a third camera
+#: is another high one across from cam1 (cam1 sees both tags); a fourth is a low
+#: one on the other side, across from cam2, making a second pair, tied to the
+#: first by the two high cameras, which face each other over the workspace.
+_ROLES = {
+    2: [("high", 1, (1,)), ("low", 1, (0,))],
+    3: [("high", 1, (1,)), ("low", 1, (0, 2)), ("high", 1, (1,))],
+    4: [("high", 1, (1,)), ("low", 1, (0, 2, 3)), ("high", 1, (1,)), ("high", 1, (1,))],
+}
+
+
+def _draw_eyes(rng: np.random.Generator, n: int, C: np.ndarray, dist: tuple[float, float]) -> list[np.ndarray] | None:
+    """Camera centres round the workspace centre C, each ``dist`` from it (see
+    _ROLES). A low camera (0.28-0.7 m) stands at the foot of the trees or in the
+    alley, to one side of the workspace along the row, looking up at it. A high
+    one (1.5-3 m) stands across the workspace from its low camera, so that each
+    sees the other's tag beyond the workspace: up to 70 deg round from straight
+    across (more often towards the picker's back than the trees) and up to 25
+    deg higher. None: the draw does not fit the orchard."""
+    side = float(rng.choice([-1.0, 1.0]))
+    eyes: dict[int, np.ndarray] = {}
+    spread: list[float] = []
+    order = sorted(range(n), key=lambda i: (_ROLES[n][i][0] != "low", i))  # the low cameras first, cam1 first of them
+    for i in order:
+        kind, low, _ = _ROLES[n][i]
+        for _ in range(100):  # redraw a camera that does not fit the orchard
+            # near high cameras fail the checks more often (the workspace fills
+            # their view): drawn more often, so that the layouts kept spread
+            u = rng.uniform()
+            d = dist[0] + (dist[1] - dist[0]) * (u if kind == "low" else u**1.8)
+            if kind == "low" and i == 1:
+                z, y = rng.uniform(0.28, 0.70), rng.uniform(-0.30, WALL_Y - 0.12)
+                h2 = d * d - (z - C[2]) ** 2 - (y - C[1]) ** 2
+                if h2 >= 0.25:
+                    eyes[i] = np.array([C[0] + side * np.sqrt(h2), y, z])
+                    break
+            elif kind == "low":
+                # the second low camera: across the workspace from cam1, within
+                # 30 deg, so that the two low ones see each other's tags
+                z = rng.uniform(0.28, 0.70)
+                h2 = d * d - (z - C[2]) ** 2
+                v = C - eyes[1]
+                az = np.arctan2(v[1], v[0]) + np.radians(rng.uniform(-30.0, 30.0))
+                e = np.array([C[0] + np.sqrt(max(h2, 0)) * np.cos(az), C[1] + np.sqrt(max(h2, 0)) * np.sin(az), z])
+                if h2 >= 0.25 and -0.30 <= e[1] <= WALL_Y - 0.12:
+                    eyes[i] = e
+                    break
+            else:
+                v = C - eyes[low]  # straight across, beyond the workspace
+                az = np.arctan2(v[1], v[0]) - np.sign(v[0]) * np.radians(rng.uniform(-25.0, 70.0))
+                el = np.arctan2(v[2], np.hypot(v[0], v[1])) + np.radians(rng.uniform(-5.0, 25.0))
+                e = C + d * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+                if not 1.5 <= e[2] <= 3.0 or e[1] > WALL_Y - 0.15:
+                    continue
+                if any(abs(az - a) < np.radians(20) for a in spread):
+                    continue  # two high cameras across from one low one: keep them apart
+                spread.append(az)
+                eyes[i] = e
+                break
+        else:
+            return None
+    return [eyes[i] for i in range(n)]
+
+
+def _aim(rng: np.random.Generator, eye: np.ndarray, points: np.ndarray, cam: PinholeCamera, C: np.ndarray) -> np.ndarray | None:
+    """T_S_cam of a level camera at ``eye`` whose view holds every point, aimed at
+    a random place within the slack the points leave (None: they do not fit)."""
+    T0 = look_at(eye, C, np.array([0.0, 0.0, 1.0]))
+    pc = (points - eye) @ T0[:3, :3]
+    if (pc[:, 2] <= 0.1).any():
+        return None
+    ax = np.arctan2(pc[:, 0], pc[:, 2])
+    ay = np.arctan2(pc[:, 1], np.hypot(pc[:, 0], pc[:, 2]))
+    half_x = np.arctan(0.43 * cam.width / cam.fx)  # central 86 %: room for the level constraint and the mounts
+    half_y = np.arctan(0.43 * cam.height / cam.fy)
+    slack_x, slack_y = 2 * half_x - np.ptp(ax), 2 * half_y - np.ptp(ay)
+    if slack_x < 0 or slack_y < 0:
+        return None
+    yaw = (ax.max() + ax.min()) / 2 + rng.uniform(-0.25, 0.25) * slack_x
+    pitch = (ay.max() + ay.min()) / 2 + rng.uniform(-0.25, 0.25) * slack_y
+    d = T0[:3, :3] @ np.array([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)])
+    return look_at(eye, eye + d, np.array([0.0, 0.0, 1.0]))
+
+
+def _clear_of_workspace(viewer: ExternalRig, T_S_tag: np.ndarray, size: float, points: np.ndarray, grow: float = 0.03) -> bool:
+    """Whether a tag is seen beside the workspace (outside the convex hull of its
+    points in the image, with a margin) rather than through it, where the
+    gripper and the picker's arm would hide it half of the time."""
+    T_C_S = invert(viewer.T_S_cam)
+    uv, _ = viewer.camera.project(points @ T_C_S[:3, :3].T + T_C_S[:3, 3])
+    hull = cv2.convexHull(uv.astype(np.float32))
+    h = 0.625 * size  # the printed sheet
+    sheet = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0], [0, 0, 0]]) @ T_S_tag[:3, :3].T + T_S_tag[:3, 3]
+    st, _ = viewer.camera.project(sheet @ T_C_S[:3, :3].T + T_C_S[:3, 3])
+    g = grow * viewer.camera.width
+    return all(cv2.pointPolygonTest(hull, (float(x), float(y)), True) < -g for x, y in st)
+
+
+def _frames(rig: ExternalRig, points: np.ndarray, quads: list[Quad], margin: float = 0.06) -> bool:
+    """Whether every point is inside the image (with a margin) and not hidden by the scene."""
+    T_C_S = invert(rig.T_S_cam)
+    uv, ok = rig.camera.project(points @ T_C_S[:3, :3].T + T_C_S[:3, 3])
+    w, h = rig.camera.width, rig.camera.height
+    if not (ok.all() and ((uv[:, 0] > margin * w) & (uv[:, 0] < (1 - margin) * w) & (uv[:, 1] > margin * h) & (uv[:, 1] < (1 - margin) * h)).all()):
+        return False
+    return not any(_segment_blocked(rig.T_S_cam[:3, 3], x, quads, []) for x in points)
+
+
+def _sight_graph_ok(seen: dict[tuple[str, str], bool], names: list[str]) -> bool:
+    """Every camera sees another's tag, every tag is seen, and all are linked to cam0."""
+    if not all(any(seen[(a, b)] for b in names if b != a) for a in names):
+        return False
+    if not all(any(seen[(b, a)] for b in names if b != a) for a in names):
+        return False  # calibrate-rig needs each tag seen by someone
+    reach, todo = {names[0]}, [names[0]]
+    while todo:
+        a = todo.pop()
+        for b in names:
+            if b not in reach and (seen[(a, b)] or seen[(b, a)]):
+                reach.add(b)
+                todo.append(b)
+    return reach == set(names)
+
+
+def _external_rigs(rng: np.random.Generator, n: int, size: tuple[int, int], dist: tuple[float, float],
+                   workspace: np.ndarray, C: np.ndarray, quads: list[Quad], apples: list[Sphere]) -> tuple[list[ExternalRig], list[Quad]]:
+    """Draw camera layouts until one frames the workspace in every camera and ties
+    every camera into the rig through the tags (rejection sampling: deterministic
+    for a seed)."""
+    # the gripper's body reaches ~20 cm above the nominal camera points (the
+    # marker cube) and the hand ~10 cm below: a camera frames most of it (the
+    # points themselves) and keeps the tags it needs clear of all of it
+    body = np.vstack([workspace + [0, 0, 0.20], workspace + [0, 0, -0.10]])
+    for _ in range(_MAX_TRIES):
+        eyes = _draw_eyes(rng, n, C, dist)
+        if eyes is None:
+            continue
+        if any(np.linalg.norm(workspace - e, axis=1).min() < 0.6 for e in eyes):
+            continue  # in the picker's way
+        if any(np.linalg.norm(a - b) < 0.6 for k, a in enumerate(eyes) for b in eyes[:k]):
+            continue
+        cams = [external_camera_model(size, rng, lens_zoom(float(np.linalg.norm(e - C)), size[0])) for e in eyes]
+        # each camera frames the tags of its partners (they hang ~0.2 m below the lenses)
+        below = np.array([0.0, 0.0, -0.2])
+        rigs, ok = [], True
+        for i, (e, cam) in enumerate(zip(eyes, cams)):
+            partners = [eyes[k] + below for k in _ROLES[n][i][2]]
+            T = _aim(rng, e, np.vstack([workspace, *partners]), cam, C)
+            if T is None:
+                ok = False
+                break
+            rigs.append(ExternalRig(f"cam{i}", cam, T, i, _mount(None), rng.uniform(1 / 250, 1 / 120)))
+        if not ok:
+            continue
+        # each tag: the smallest print that every camera with it in view sees well
+        # enough, or failing that the smallest that some camera sees well enough
+        for j, r in enumerate(rigs):
+            fits = []
+            for s in TAG_PRINT_SIZES:
+                r.tag_size, r.T_cam_tag = s, _mount(None, s)
+                px = [tag_sighting_px(a, r.T_S_tag, s, quads, apples) for a in rigs if a is not r]
+                px = [x for x in px if x > 0]
+                fits.append((bool(px) and min(px) >= MIN_TAG_PX, bool(px) and max(px) >= MIN_TAG_PX))
+            pick = next((k for k, f in enumerate(fits) if f[0]), next((k for k, f in enumerate(fits) if f[1]), 0))
+            r.tag_size = TAG_PRINT_SIZES[pick]
+        for r in rigs:
+            r.T_cam_tag = _mount(rng, r.tag_size)
+        tag_quads = [q for r in rigs for q in _tag_quads(r)]
+        if min(q.corners()[:, 2].min() for q in tag_quads) < 0.0:
+            continue  # a big tag under a low camera would reach into the ground
+        if not all(_frames(r, workspace, quads) for r in rigs):
+            continue
+        names = [r.name for r in rigs]
+        seen = {(a.name, b.name): tag_sighting_px(a, b.T_S_tag, b.tag_size, _blockers(quads, tag_quads, a.tag_id, b.tag_id), apples) >= MIN_TAG_PX
+                and _clear_of_workspace(a, b.T_S_tag, b.tag_size, body)
+                for a in rigs for b in rigs if a is not b}
+        if _sight_graph_ok(seen, names):
+            return rigs, tag_quads
+    raise RuntimeError(f"no layout of {n} external cameras at {dist[0]}-{dist[1]} m fits the scene")
+
+
+#: external cameras the layout knows how to place (_ROLES)
+MAX_EXTERNAL = 4
+
+
+def build_scene(rng: np.random.Generator, n_apples: int, external_size: tuple[int, int], n_external: int,
+                distance_m: tuple[float, float] = DISTANCE_M) -> Scene:
+    """The orchard, the crate, the apples and ``n_external`` cameras, each
+    ``distance_m`` from the workspace centre (drawn per camera)."""
+    if n_external > MAX_EXTERNAL:
+        raise ValueError(f"the simulator places at most {MAX_EXTERNAL} external cameras")
     X, Y, Z = np.eye(3)
     quads: list[Quad] = []
-    # Orchard wall and ground.
-    quads.append(Quad(np.array([-2.0, WALL_Y, 3.0]), X, -Z, 4.0, 3.0, foliage_texture(rng), True, "wall"))
-    quads.append(Quad(np.array([-3.0, WALL_Y, 0.0]), X, -Y, 6.0, 5.0, ground_texture(rng), True, "ground"))
+    # Orchard wall and ground; the row goes on, mirrored, for cameras far along it.
+    foliage, ground = foliage_texture(rng), ground_texture(rng)
+    quads.append(Quad(np.array([-2.0, WALL_Y, 3.0]), X, -Z, 4.0, 3.0, foliage, True, "wall"))
+    quads.append(Quad(np.array([-3.0, WALL_Y, 0.0]), X, -Y, 6.0, 5.0, ground, True, "ground"))
+    foliage_m, ground_m = np.ascontiguousarray(foliage[:, ::-1]), np.ascontiguousarray(ground[:, ::-1])
+    for x0 in (-6.0, 2.0):
+        quads.append(Quad(np.array([x0, WALL_Y, 3.0]), X, -Z, 4.0, 3.0, foliage_m, True, "wall_row"))
+    for x0 in (-9.0, 3.0):
+        quads.append(Quad(np.array([x0, WALL_Y, 0.0]), X, -Y, 6.0, 5.0, ground_m, True, "ground_row"))
     # Storage: a crate on a stand, the storage marker on a board behind it.
     box_c = np.array([0.75, 0.35]) + rng.normal(0, 0.02, 2)
     stand_z, bw, bd, bh = 0.55, 0.40, 0.30, 0.25
@@ -261,22 +551,18 @@ def build_scene(rng: np.random.Generator, n_apples: int, external_size: tuple[in
         if all(np.linalg.norm(c - a.center) > 0.22 for a in apples):
             red = rng.uniform(0.75, 1.0)
             apples.append(Sphere(c, r, np.array([200 * red, 40 + 50 * (1 - red), 30.0])))
+    # Where the gripper's body goes: before each apple (identify, grasp), over
+    # the crate and leaving it (motion.py's nominal poses, the camera some 17 cm
+    # behind the fingertips).
+    crate = np.array([box_c[0], box_c[1], top_z])
+    workspace = np.array(
+        [a.center + d for a in apples for d in ([0, -0.47, 0], [0, -0.17, 0])]
+        + [crate + [0, -0.12, 0.25], crate + [-0.40, -0.20, 0.55]]
+    )
+    C = 0.5 * (np.mean([a.center for a in apples], axis=0) + crate)
     # External cameras, each over its tag.
-    rigs: list[ExternalRig] = []
-    tag_quads: list[Quad] = []
-    for i in range(n_external):
-        eye, target = RIG_LAYOUT[i]
-        eye = eye + rng.normal(0, 0.03, 3)
-        T = look_at(eye, target + rng.normal(0, 0.03, 3), Z)
-        rig = ExternalRig(f"cam{i}", external_camera_model(external_size, rng), T, i, _mount(rng), rng.uniform(1 / 250, 1 / 120))
-        rigs.append(rig)
-        tag_quads.append(apriltag_quad(rig.T_S_tag, rig.tag_id, TAG_SIZE))
-        # The white backing plate of the tag, a little behind it, facing the same way.
-        Tb = rig.T_S_tag.copy()
-        Tb[:3, :3] = Tb[:3, :3] @ np.diag([-1.0, 1.0, -1.0])
-        Tb[:3, 3] += rig.T_S_tag[:3, 2] * 0.003
-        tag_quads.append(quad_from_pose(Tb, 0.30, 0.30, flat_texture((235, 235, 230)), f"plate{i}"))
-    return Scene(quads, apples, T_S_storage, np.array([box_c[0], box_c[1]]), top_z, rigs, tag_quads)
+    rigs, tag_quads = _external_rigs(rng, n_external, external_size, distance_m, workspace, C, quads, apples)
+    return Scene(quads, apples, T_S_storage, np.array([box_c[0], box_c[1]]), top_z, rigs, tag_quads, workspace, C)
 
 
 # -- the gripper, in the on-board camera frame C -------------------------------------
@@ -331,14 +617,45 @@ HOUSING_POLYGON = [(-0.70, 0.17), (-0.42, 0.25), (-0.16, 0.355), (0.16, 0.355), 
 
 
 def rig_visibility(scene: Scene) -> dict[tuple[str, str], bool]:
-    """Whether each camera's image holds each other camera's tag centre (a layout check)."""
-    out = {}
-    for a in scene.rigs:
-        for b in scene.rigs:
-            if a is b:
-                continue
-            p = (invert(a.T_S_cam) @ np.append(b.T_S_tag[:3, 3], 1))[:3]
-            uv, ok = a.camera.project(p[None])
-            u, v = uv[0]
-            out[(a.name, b.name)] = bool(ok[0] and 0.05 * a.camera.width < u < 0.95 * a.camera.width and 0.05 * a.camera.height < v < 0.95 * a.camera.height)
+    """Whether each camera sees each other camera's tag: wholly in its image,
+    facing it, not hidden by the scene and at least MIN_TAG_PX wide (a layout check)."""
+    return {
+        (a.name, b.name): tag_sighting_px(a, b.T_S_tag, b.tag_size, _blockers(scene.quads, scene.tag_quads, a.tag_id, b.tag_id), scene.apples) >= MIN_TAG_PX
+        for a in scene.rigs
+        for b in scene.rigs
+        if a is not b
+    }
+
+
+def tag_sightings_px(scene: Scene) -> dict[tuple[str, str], float]:
+    """The tag of each camera as each other camera sees it: its black square's
+    mean edge in pixels (0: not in view, facing away or hidden)."""
+    return {
+        (a.name, b.name): tag_sighting_px(a, b.T_S_tag, b.tag_size, _blockers(scene.quads, scene.tag_quads, a.tag_id, b.tag_id), scene.apples)
+        for a in scene.rigs
+        for b in scene.rigs
+        if a is not b
+    }
+
+
+def body_markers_facing(rig: ExternalRig, p_S_C: np.ndarray, R_S_C: np.ndarray, max_angle_deg: float = 60.0,
+                        min_px: float = 12.0) -> np.ndarray:
+    """(N,) how many body markers face ``rig``'s camera at each of N on-board camera
+    poses: within ``max_angle_deg`` of facing it, inside its image and at least
+    ``min_px`` wide (geometry only: no occlusion by the hand or the gripper)."""
+    specs = body_markers()
+    T_C_S = invert(rig.T_S_cam)
+    eye = rig.T_S_cam[:3, 3]
+    out = np.zeros(len(p_S_C), int)
+    cam = rig.camera
+    for m in specs:
+        c = np.einsum("nij,j->ni", R_S_C, m.T_C_marker[:3, 3]) + p_S_C
+        n = np.einsum("nij,j->ni", R_S_C, m.T_C_marker[:3, 2])
+        to_eye = eye - c
+        dist = np.linalg.norm(to_eye, axis=1)
+        facing = np.einsum("ni,ni->n", n, to_eye) / dist > np.cos(np.radians(max_angle_deg))
+        uv, ok = cam.project(c @ T_C_S[:3, :3].T + T_C_S[:3, 3])
+        inside = ok & (uv[:, 0] > 0) & (uv[:, 0] < cam.width) & (uv[:, 1] > 0) & (uv[:, 1] < cam.height)
+        big = cam.fx * m.size / dist >= min_px
+        out += facing & inside & big
     return out

@@ -192,14 +192,63 @@ def _T(T: np.ndarray) -> dict:
     return Transform.from_matrix(T).model_dump(exclude_none=True)
 
 
+#: each external camera's clock offset (session time of its first frame) is drawn in this range (s)
+CLOCK_OFFSET_S = (-5.0, 5.0)
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """A session's light: ``gain`` scales the scene's brightness (overcast to
+    bright sun), ``haze`` (0-1) lifts the blacks towards a grey veil (haze,
+    flare), lowering the contrast; each external camera adds its own gain."""
+
+    gain: float = 1.0
+    haze: float = 0.0
+    camera_gain: tuple[float, ...] = ()
+
+    def apply(self, img: np.ndarray, gain: float = 1.0, power: float = 1.0) -> np.ndarray:
+        """In place on a float32 RGB image; returns it. ``power`` < 1: an auto
+        exposure that takes out part of the session's gain."""
+        g = np.float32(self.gain**power * gain)
+        img *= g * np.float32(1.0 - self.haze)
+        img += g * np.float32(self.haze * 110.0)
+        return img
+
+
+def draw_lighting(rng: np.random.Generator, n_external: int) -> Lighting:
+    # log-uniform 0.55-1.5: an overcast morning to noon sun; a camera's auto
+    # exposure takes out some of it (onboard.py, external.py)
+    return Lighting(float(np.exp(rng.uniform(np.log(0.55), np.log(1.5)))), float(rng.uniform(0.0, 0.35)),
+                    tuple(float(g) for g in rng.uniform(0.85, 1.15, n_external)))
+
+
+def draw_timing(rng: np.random.Generator, names: list[str]) -> tuple[dict[str, float], dict[str, float], float]:
+    """Each external camera's clock offset (session time of its first frame) and
+    how long it records past the on-board video's end, and the hold the picker
+    must keep at the start. The cameras are started by hand before or after the
+    on-board one: one that starts late must still see the whole harvest, so the
+    picker holds still until the last one runs (and 0.3-0.6 s more)."""
+    offsets = {n: float(rng.uniform(*CLOCK_OFFSET_S)) for n in names}
+    tails = {n: float(rng.uniform(0.3, 1.0)) for n in names}
+    lead = max(0.0, max(offsets.values())) + float(rng.uniform(0.3, 0.6))
+    return offsets, tails, lead
+
+
+def external_frame_count(duration_s: float, clock_offset_s: float, tail_s: float, fps: float) -> int:
+    """Frames of an external camera whose first frame is at session time
+    ``clock_offset_s`` and whose last is ``tail_s`` or less past ``duration_s``."""
+    return int(np.floor((duration_s + tail_s - clock_offset_s) * fps)) + 1
+
+
 def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: ProgressFn) -> SimulationResult:
     rng = np.random.default_rng(seed)
-    scene = sc.build_scene(rng, p.n_tasks, p.external_size, p.n_external)
-    motion = generate_motion(rng, scene, p)
+    scene = sc.build_scene(rng, p.n_tasks, p.external_size, p.n_external, p.external_distance_m)
+    clock_offsets, tails, lead = draw_timing(rng, [r.name for r in scene.rigs])
+    motion = generate_motion(rng, scene, p, lead_s=lead)
+    lighting = draw_lighting(rng, len(scene.rigs))
     T_W_S = invert(scene.T_S_W)
     noise = ImuNoise()
     imu, imu_truth = synthesize_imu(rng, motion, UMI_GOPRO_T_IMU_CAM, noise)
-    clock_offsets = {r.name: float(-rng.uniform(0.1, 1.0)) for r in scene.rigs}
     start_date = dt.datetime(2026, 6, 1, 9, 0, 0, tzinfo=dt.timezone.utc) + dt.timedelta(seconds=int(rng.integers(0, 8 * 3600)))
     blackouts = []
     if p.blackout_period_s > 0:
@@ -214,16 +263,16 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
     w, h = p.onboard_size
     onboard_cam = UMI_GOPRO_2_7K.scaled(w, h)
     n_onboard = int(np.floor(motion.duration * p.onboard_fps)) + 1
-    onboard = OnboardRenderer(onboard_cam, scene, motion, p.onboard_fps, seed, p.finger_dropout, p.storage_occluded)
+    onboard = OnboardRenderer(onboard_cam, scene, motion, p.onboard_fps, seed, p.finger_dropout, p.storage_occluded, lighting)
     jobs = [VideoJob("on-board video", onboard, n_onboard, root / "onboard/video.mp4", p.onboard_fps)]
     cal = calibration_motion(rng, motion)
-    cal_renderer = OnboardRenderer(onboard_cam, scene, cal, p.onboard_fps, seed + 1)
+    cal_renderer = OnboardRenderer(onboard_cam, scene, cal, p.onboard_fps, seed + 1, lighting=lighting)
     n_cal = int(np.floor(cal.duration * p.onboard_fps)) + 1
     jobs.append(VideoJob("gripper calibration", cal_renderer, n_cal, root / "onboard/gripper_calibration.mp4", p.onboard_fps))
     n_ext = {}
-    for rig in scene.rigs:
-        r = ExternalRenderer(rig, scene, motion, clock_offsets[rig.name], seed, blackouts, p.external_fps)
-        n_ext[rig.name] = int(np.floor((motion.duration - clock_offsets[rig.name]) * p.external_fps)) + 1
+    for k, rig in enumerate(scene.rigs):
+        r = ExternalRenderer(rig, scene, motion, clock_offsets[rig.name], seed, blackouts, p.external_fps, lighting, lighting.camera_gain[k])
+        n_ext[rig.name] = external_frame_count(motion.duration, clock_offsets[rig.name], tails[rig.name], p.external_fps)
         # webcam-like streams: a lighter encoder setting, as such cameras record
         jobs.append(VideoJob(f"{rig.name} video", r, n_ext[rig.name], root / f"external/{rig.name}.mp4", p.external_fps, 20, "ultrafast"))
     _render_videos(jobs, progress, workers)
@@ -300,7 +349,7 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
             r.name: {
                 "video": f"external/{r.name}.mp4",
                 "intrinsics": f"calibration/{r.name}_intrinsics.json",
-                "tag": {"id": r.tag_id, "size_m": sc.TAG_SIZE, "T_tag_cam": _T(invert(r.T_cam_tag))},
+                "tag": {"id": r.tag_id, "size_m": r.tag_size, "T_tag_cam": _T(invert(r.T_cam_tag))},
             }
             for r in scene.rigs
         },
