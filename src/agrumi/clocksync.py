@@ -125,7 +125,7 @@ class RateMatch:
         gb = np.stack([np.interp(self.t_b[m] + o, self.t_gyro, self.G[:, j]) for j in range(self.G.shape[1])], axis=1)
         return (gb - ga) / self.span[m]
 
-    def coarse(self, grid: np.ndarray) -> np.ndarray:
+    def coarse(self, grid: np.ndarray, motion_cover: float = MIN_MOTION_COVER) -> np.ndarray:
         """A robust cost at each offset of ``grid`` (inf where too few rates
         fall over the IMU): the mean Cauchy loss of the residual vectors, the
         gyro's constant bias (their median) removed. A plain cross-correlation
@@ -142,7 +142,7 @@ class RateMatch:
         count = np.array([m.sum() for m in masks])
         cost = np.full(len(grid), np.inf)
         for k, (o, m) in enumerate(zip(grid, masks)):
-            if count[k] < 20 or cover[k] < MIN_MOTION_COVER * cover.max():
+            if count[k] < 20 or cover[k] < motion_cover * cover.max():
                 continue
             r = self.mean_gyro(o, m) - self.rate[m]
             sq = np.sum((r - np.median(r, axis=0)) ** 2, axis=1)
@@ -201,10 +201,16 @@ def local_minima(grid: np.ndarray, cost: np.ndarray, k: int = N_CANDIDATES,
 
 
 def rate_candidates(match: RateMatch, center: float, span_s: float, step_s: float = 0.0025,
-                    k: int = N_CANDIDATES) -> list[tuple[float, float]]:
-    """The rates' best local minima over ``center`` +- ``span_s``."""
+                    k: int = N_CANDIDATES, uncovered: int = 0) -> list[tuple[float, float]]:
+    """The rates' best local minima over ``center`` +- ``span_s``; with
+    ``uncovered`` > 0, also that many of the best minima among shifts that keep
+    little motion over the IMU (for a judge that sees every pose)."""
     grid = center + np.arange(-span_s, span_s + step_s / 2, step_s)
     cands = local_minima(grid, match.coarse(grid), k)
+    if uncovered:
+        for o, c in local_minima(grid, match.coarse(grid, motion_cover=0.0), k + uncovered):
+            if len(cands) < k + uncovered and all(abs(o - o2) >= CANDIDATE_SEPARATION_S for o2, _ in cands):
+                cands.append((o, c))
     if not cands:
         raise InputError("time offset: the IMU and the poses do not overlap within the search span")
     return cands
@@ -441,7 +447,12 @@ def camera_offset(imu: ImuSamples, cam: CameraPoses, R_imu_cam: np.ndarray, cent
     rot_var = np.trace(cam.cov[:, 3:6, 3:6], axis1=1, axis2=2) / 3
     R_wg = cam.R @ R_imu_cam.T
     scored = []
-    for o0, _ in rate_candidates(match, center, span_s):
+    # the shifts that keep little motion over the IMU are judged too: a camera
+    # that sees two markers only while the gripper is still (at the start,
+    # before the IMU runs, and at the end) has its truth there (quick seed 110
+    # of the varied simulator: cam1 locked 8.6 s off; the attitude, over every
+    # pose, scores the truth 1.8 against 15-22)
+    for o0, _ in rate_candidates(match, center, span_s, uncovered=3):
         est, bias = match.refine(o0, 0.0025)
         score, n = attitude_score(gyro_attitude(imu.t, imu.gyro, bias), cam.t, R_wg, rot_var, est.offset_s)
         scored.append((score, n, est, bias))
@@ -455,26 +466,26 @@ def camera_offset(imu: ImuSamples, cam: CameraPoses, R_imu_cam: np.ndarray, cent
             "rates_from": "two-or-more-marker frames" if use is multi else "every pose (few two-marker frames)"}
 
 
-def relative_clock_offset(t0: np.ndarray, p0: np.ndarray, t1: np.ndarray, p1: np.ndarray, span_s: float = 2.0,
+def relative_clock_offset(t0: np.ndarray, p0: np.ndarray, t1: np.ndarray, p1: np.ndarray, span_s: float = 2 * CAMERA_SPAN_S,
                           center: float = 0.0) -> float | None:
     """Offset o such that camera 1 at time t sees what camera 0 sees at t + o:
-    the shift minimising the median distance between the two trajectories,
-    searched over ``center`` +- ``span_s`` at 10 ms, then at 1 ms."""
-    best, best_off = np.inf, None
-    for coarse in (center + np.arange(-span_s, span_s, 0.01), None):
-        grid = coarse if coarse is not None else best_off + np.arange(-0.015, 0.015, 0.001)
-        for o in grid:
-            ts = t1 + o
-            m = (ts > t0[0]) & (ts < t0[-1])
-            if m.sum() < 10:
-                continue
-            q = np.stack([np.interp(ts[m], t0, p0[:, k]) for k in range(3)], axis=1)
-            d = float(np.median(np.linalg.norm(q - p1[m], axis=1)))
-            if d < best:
-                best, best_off = d, float(o)
-        if best_off is None:
-            return None
-    return best_off
+    the shift minimising the median distance between the two trajectories
+    (``overlap_curve``), searched over ``center`` +- ``span_s`` at 10 ms, then
+    at 1 ms. The default span: each camera within +-CAMERA_SPAN_S of the IMU
+    (two cameras started 3 s apart were matched 1 s off with +-2 s, and the
+    rig's bundle adjustment then fitted mismatched views: 5.5 px held out).
+    A shift that overlays fewer than half the most pairs any shift does is
+    not taken: a few pairs match by chance."""
+    coarse = center + np.arange(-span_s, span_s, 0.01)
+    pairs = np.array([np.count_nonzero((t1 + o > t0[0]) & (t1 + o < t0[-1])) for o in coarse])
+    cost = overlap_curve(t0, p0, t1, p1, coarse)
+    cost[pairs < MIN_COVER * pairs.max(initial=0)] = np.inf
+    if not np.isfinite(cost).any():
+        return None
+    o0 = float(coarse[int(np.argmin(cost))])
+    fine = o0 + np.arange(-0.015, 0.015, 0.001)
+    cf = overlap_curve(t0, p0, t1, p1, fine)
+    return float(fine[int(np.argmin(cf))]) if np.isfinite(cf).any() else o0
 
 
 def _combine(estimates: list[tuple[float, float, str]]) -> tuple[float, float, str]:
@@ -755,67 +766,6 @@ def clock_offsets(c: ClockInputs) -> dict:
     return out
 
 
-#: the fused-trajectory refinement: its passes, and the step for the velocity (s)
-FUSED_PASSES, FUSED_STEP_S = 3, 0.005
-
-
-def fused_offsets(c: ClockInputs, offsets: dict, passes: int = FUSED_PASSES) -> dict:
-    """Each camera's offset refined against the smoother's trajectory from the
-    IMU and every camera: a pose taken delta late sits where the trajectory
-    is delta later, so its residual is about v delta in position and
-    omega delta in rotation. delta is the weighted least-squares fit of
-    those over the camera's poses (inverse covariances, 5-sigma outliers
-    out), applied and fitted again: the trajectory leans towards the
-    camera's own poses, so one pass undershoots. Positions time a camera
-    where rotations alone (the attitude refinement) left 2-5 ms on the quick
-    preset: each pose's position is good to a few mm and the hand moves at
-    0.3-1 m/s."""
-    imu, o_imu = c.imu, offsets["imu"]["time_offset_s"]
-    on_session = ImuSamples(imu.t - o_imu, imu.gyro, imu.accel)
-    cams = {k: dict(e) for k, e in offsets["cameras"].items()}
-    timed = sorted(k for k, e in cams.items() if e.get("clock_offset_s") is not None)
-    fits: dict[str, tuple[float, float, int]] = {}
-    for _ in range(passes):
-        cur = {"imu": offsets["imu"], "cameras": cams}
-        meas = measurements(c.cameras, cur)
-        tq = np.concatenate([meas.t - FUSED_STEP_S, meas.t, meas.t + FUSED_STEP_S])
-        f = fuse(on_session, meas, tq, c.T_imu_cam, c.noise, FusionOptions(smooth=True))
-        m = len(meas.t)
-        p0, p, p1 = f.p[:m], f.p[m:2 * m], f.p[2 * m:]
-        R0, R, R1 = f.R[:m], f.R[m:2 * m], f.R[2 * m:]
-        v = (p1 - p0) / (2 * FUSED_STEP_S)
-        w = so3_log(np.einsum("nij,nkj->nik", R1, R0)) / (2 * FUSED_STEP_S)  # world frame
-        r_p = meas.p - p
-        r_r = so3_log(np.einsum("nij,nkj->nik", meas.R, R))
-        for k, cam in enumerate(sorted(c.cameras)):
-            if cam not in timed:
-                continue
-            j = meas.source == k
-            J = np.concatenate([v[j], w[j]], axis=1)[:, :, None]  # (n,6,1): d residual / d delta
-            r = np.concatenate([r_p[j], r_r[j]], axis=1)
-            info = np.linalg.inv(meas.cov[j] + 1e-12 * np.eye(6))
-            chi = np.einsum("ni,nij,nj->n", r, info, r)
-            keep = chi < 25 * 6 * max(np.median(chi) / 6, 1.0)
-            H = float(np.einsum("nia,nij,nja->", J[keep], info[keep], J[keep]))
-            g = float(np.einsum("nia,nij,nj->", J[keep], info[keep], r[keep]))
-            if H <= 0:
-                continue
-            delta = g / H
-            dof = max(6 * int(keep.sum()) - 1, 1)
-            scale = max(float(np.sum(chi[keep]) / dof), 1.0)  # a misfit widens the sigma
-            fits[cam] = (delta, float(np.sqrt(scale / H)), int(keep.sum()))
-            # the pose at camera time t is the trajectory at session t + o + delta
-            cams[cam]["clock_offset_s"] += delta
-            cams[cam]["relative_to_imu_s"] += delta
-    sd_imu = offsets["imu"]["std_s"]
-    for cam, (_, std, n) in fits.items():
-        e = cams[cam]
-        e["method"] = "fused trajectory (positions and rotations against the smoother)"
-        e["fused"] = {"std_s": std, "n_poses": n, "attitude_relative_to_imu_s": offsets["cameras"][cam]["relative_to_imu_s"]}
-        e["relative_std_s"] = std
-        e["std_s"] = float(np.hypot(std, sd_imu)) if sd_imu is not None else None
-    return {**offsets, "cameras": cams}
-
 
 #: the innovation search: half-width (s, at least), step (s), cap on one pose's NIS
 INNOVATION_SPAN_S, INNOVATION_STEP_S, NIS_CAP = 0.008, 0.001, 50.0
@@ -863,6 +813,8 @@ def innovation_search(c: ClockInputs, offsets: dict, cam: str, o0: float, span_s
 #: a runner-up whose innovations are worse by less than this (a chi-square
 #: difference: 5 sigmas) leaves a clock ambiguous
 DECISIVE_CHI2 = 25.0
+#: two innovation minima closer than this are one
+SAME_MINIMUM_S = 0.005
 
 
 def _with_offset(e: dict, o: float, o_imu: float) -> dict:
@@ -889,26 +841,26 @@ def innovation_offsets(c: ClockInputs, offsets: dict, rounds: int = 2) -> dict:
             span = max(3 * (e.get("relative_std_s") or 0.0), INNOVATION_SPAN_S)
             cur = {"imu": offsets["imu"], "cameras": cams}
             o, std, cost, inside = innovation_search(c, cur, cam, e["clock_offset_s"], span)
-            gap = None
+            gap, decided = None, False
             if r == 0 and e.get("margin") is not None and e["margin"] < AMBIGUOUS_MARGIN:
                 # the runners-up the attitude could not rule out
                 best_att = e["candidates"][0]["attitude_score"]
-                alts = []
+                found_all = [(o, std, cost, inside)]
                 for cand in e["candidates"][1:]:
                     if cand["attitude_score"] < AMBIGUOUS_MARGIN * best_att:
                         oa = cand["relative_to_imu_s"] - o_imu
-                        alts.append((*innovation_search(c, cur, cam, oa, INNOVATION_SPAN_S), oa))
-                for a in alts:
-                    if a[2] < cost:
-                        gap_a = cost - a[2]
-                        o, std, cost, inside = a[:4]
-                        gap = gap_a if gap is None else min(gap, gap_a)
-                    else:
-                        gap = a[2] - cost if gap is None else min(gap, a[2] - cost)
+                        found_all.append(innovation_search(c, cur, cam, oa, INNOVATION_SPAN_S))
+                found_all.sort(key=lambda a: a[2])
+                o, std, cost, inside = found_all[0]
+                # runners-up that end in the same minimum are the same answer
+                # (two candidates 8 ms apart, one clock: quick seed 105)
+                other = [a for a in found_all[1:] if abs(a[0] - o) > SAME_MINIMUM_S]
+                gap, decided = (other[0][2] - cost if other else None), True
             cams[cam] = _with_offset(e, o, o_imu)
             prev = found.get(cam, {})
             found[cam] = {"std_s": std, "minimum_inside_span": inside, "cost": cost,
-                          "runner_up_chi2_gap": gap if r == 0 else prev.get("runner_up_chi2_gap")}
+                          "runner_up_chi2_gap": gap if r == 0 else prev.get("runner_up_chi2_gap"),
+                          "runners_up_searched": decided if r == 0 else prev.get("runners_up_searched", False)}
     sd_imu = offsets["imu"]["std_s"]
     warnings = list(offsets["warnings"])
     for cam, f in found.items():
@@ -919,11 +871,11 @@ def innovation_offsets(c: ClockInputs, offsets: dict, rounds: int = 2) -> dict:
             e["relative_std_s"] = f["std_s"]
             e["std_s"] = float(np.hypot(f["std_s"], sd_imu)) if sd_imu is not None else None
         gap = f["runner_up_chi2_gap"]
-        if gap is not None:
+        if f["runners_up_searched"]:
             # the innovations decided what the attitude could not: the warning
             # stands only if they could not either
             warnings = [w for w in warnings if not w.startswith(f"{cam}: its clock fits the gyro almost as well")]
-            if gap < DECISIVE_CHI2:
+            if gap is not None and gap < DECISIVE_CHI2:
                 warnings.append(f"{cam}: its clock is ambiguous: another offset fits the IMU and the other cameras almost "
                                 f"as well (innovation chi-square gap {gap:.1f} < {DECISIVE_CHI2:g})")
         if not f["minimum_inside_span"]:

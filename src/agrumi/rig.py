@@ -74,9 +74,11 @@ HELDOUT_FOLDS = 2
 #: weighed as the camera measures it, and the body markers), and the held-out
 #: score hardly tells good rigs apart: both methods' scores are dominated by the
 #: static corner errors every frame repeats (on one simulated session they
-#: differed by 0.001 % while the adjustment's true error was 5 times smaller), so
-#: a difference within 1 % is a tie. Rejections are for a clearly worse fit.
-HELDOUT_TOLERANCE = 0.01
+#: differed by 0.001 % while the adjustment's true error was 5 times smaller;
+#: on another, the adjustment scored 2 % worse at half Nelder-Mead's true
+#: error: 1.4 against 2.7 mm), so a difference within 5 % is a tie. Rejections
+#: are for a clearly worse fit (a failed adjustment scores many times worse).
+HELDOUT_TOLERANCE = 0.05
 METHOD_NM = "nelder-mead"
 METHOD_BA = "bundle adjustment"
 
