@@ -46,8 +46,14 @@ def test_consistent_evidence_is_ok_and_each_failure_is_named():
                 dict(storage_world_m=np.random.default_rng(1).normal(0, 0.1, (40, 3))),
                 dict(lag=0.02), dict(lag=-0.03), dict(pos_std_m=np.full(len(t), 0.02))],
         "suspect": [dict(pose_chi2=np.full(150, 5.0)), dict(lag=0.006),
-                    dict(since_update_s=np.where((t > 2) & (t < 3.5), t - 2, 0.02))],
+                    dict(since_update_s=np.where((t > 2) & (t < 3.5), t - 2, 0.02)),
+                    # a third of the poses from a camera placed in the rig to +-10 mm
+                    dict(rig_std_m=np.r_[np.zeros(100), np.full(50, 0.010)])],
     }
+    # a camera placed to +-10 mm that gives a tenth of the poses, or one placed to +-2 mm, is fine
+    for rs in (np.r_[np.zeros(135), np.full(15, 0.010)], np.full(150, 0.002)):
+        v = task_verdict(_evidence(rig_std_m=rs), [], center)
+        assert v["verdict"] == "ok", v
     for want, changes in cases.items():
         for ch in changes:
             v = task_verdict(_evidence(**ch), [], center)

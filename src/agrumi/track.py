@@ -95,6 +95,8 @@ class TrackInputs:
     video_rotation: np.ndarray | None = None
     #: per camera, its single-marker frames with two IPPE solutions (resolved after the clocks)
     ambiguous: dict = field(default_factory=dict)
+    #: per camera, its place in the rig's position 1-sigma (m, rig.json; 0 for the reference camera)
+    rig_std_m: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -227,7 +229,8 @@ def load_track_inputs(session_path: str | Path, max_imu_gap_s: float = 0.1) -> T
                        imu_cfg.T_imu_cam.as_matrix(),
                        NoiseModel(nz.gyro_noise_density, nz.accel_noise_density, nz.gyro_random_walk, nz.accel_random_walk),
                        frame_times, video_rotation(session, len(frame_times)),
-                       {c: ambiguous_poses(marker_poses, c) for c in sorted(marker_poses)})
+                       {c: ambiguous_poses(marker_poses, c) for c in sorted(marker_poses)},
+                       {c: float(np.sqrt(max(np.trace(v[:3, :3]), 0.0))) for c, v in rig_cov.items() if v is not None})
 
 
 def video_rotation(session: Session, n_frames: int) -> np.ndarray | None:
@@ -540,6 +543,10 @@ def task_verdicts(inputs: TrackInputs, res: TrackResult) -> dict:
     nis = res.nis if res.nis is not None else np.full(len(res.meas_t), np.nan)
     chi2 = res.pose_chi2 if res.pose_chi2 is not None else np.zeros(len(res.meas_t))
     clock = [w for w in res.offsets.get("warnings", [])]
+    # each pose's camera's rig 1-sigma (the cameras sorted by name, as meas_source counts them)
+    names = sorted(inputs.cameras)
+    rig_std = (np.array([inputs.rig_std_m.get(c, 0.0) for c in names])
+               if inputs.rig_std_m and res.meas_source is not None else None)
     out = []
     for task in tasks:
         a, b = task["start_time"], task["end_time"]
@@ -547,7 +554,8 @@ def task_verdicts(inputs: TrackInputs, res: TrackResult) -> dict:
         m = (res.meas_t >= a) & (res.meas_t <= b)
         sw = None if storage is None else storage[(views[0] >= a) & (views[0] <= b)]
         ev = TaskEvidence(res.t[f], res.pos_std[f], res.since_update[f], chi2[m], nis[m],
-                          None if roll is None else roll[0][f], None if roll is None else roll[1][f], sw)
+                          None if roll is None else roll[0][f], None if roll is None else roll[1][f], sw,
+                          None if rig_std is None else rig_std[res.meas_source[m]])
         v = task_verdict(ev, clock, center)
         out.append({"index": task["index"], "start_time": a, "end_time": b, "complete": task.get("complete"), **v})
     worst = max((("ok", "suspect", "bad").index(v["verdict"]) for v in out), default=0)

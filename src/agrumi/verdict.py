@@ -46,6 +46,10 @@ MIN_ROLL_RMS_RAD_S = 0.5
 STORAGE_SUSPECT_M, STORAGE_BAD_M = 0.03, 0.06
 #: fewer poses than this in a task: its residuals say nothing
 MIN_TASK_POSES = 10
+#: a camera's place in the rig (position 1-sigma, rig.json), when RIG_SHARE or
+#: more of the task's poses come from it
+RIG_STD_SUSPECT_M, RIG_STD_BAD_M = 0.008, 0.03
+RIG_SHARE = 0.2
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,7 @@ class TaskEvidence:
     video_roll_rad_s: np.ndarray | None = None  # (K,) the video's roll rate at each frame (NaN where none)
     traj_roll_rad_s: np.ndarray | None = None  # (K,) the trajectory's, between the same frames
     storage_world_m: np.ndarray | None = None  # (S,3) the storage marker through the trajectory
+    rig_std_m: np.ndarray | None = None  # (M,) each pose's camera's place in the rig, position 1-sigma
 
 
 def _grade(value: float, suspect: float, bad: float, above: bool = True) -> int:
@@ -123,6 +128,19 @@ def task_verdict(ev: TaskEvidence, clock_warnings: list[str], storage_center: np
         if g:
             checks.append((g, f"the storage marker, placed through the trajectory, moves {d * 1e2:.1f} cm: "
                               "the trajectory is off where the gripper is over the crate"))
+    if ev.rig_std_m is not None and len(ev.rig_std_m):
+        # the rig's error is one offset for all of a camera's poses: the
+        # filter does not average it down, so a task that leans on a camera
+        # placed to +-10 mm cannot be better than that (quick seed 109 of the
+        # varied simulator: 5 mm RMSE, cam1 placed to +-10 mm, every other
+        # check fine). The rig's sigma errs large (benchmarks.md: true errors
+        # 3-6 mm at sigmas of 5.5-7.3 mm), hence 8 mm.
+        rs = float(np.percentile(ev.rig_std_m, 100 * (1 - RIG_SHARE)))
+        figures["rig_std_m"] = rs
+        g = _grade(rs, RIG_STD_SUSPECT_M, RIG_STD_BAD_M)
+        if g:
+            checks.append((g, f"{RIG_SHARE:.0%} or more of its poses come from a camera placed in the rig to "
+                              f"+-{rs * 1e3:.1f} mm (1 sigma)"))
     for w in clock_warnings:
         checks.append((1, f"clock: {w}"))
     worst = max((g for g, _ in checks), default=0)
