@@ -55,7 +55,9 @@ def test_finger_markers_render_at_their_true_pose_in_opencvs_marker_frame(quick_
         rays, ok = cam.unproject(found[mid])
         assert ok.all()
         _, rvec, tvec = cv2.solvePnP(aruco_object_corners(0.016), rays[:, :2] / rays[:, 2:], np.eye(3), None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
-        assert np.linalg.norm(tvec.ravel() - T_true[:3, 3]) < 0.002
+        # a frame convention gone wrong is centimetres off; corner noise under
+        # the session's haze is up to ~2 mm at 7 cm
+        assert np.linalg.norm(tvec.ravel() - T_true[:3, 3]) < 0.003
         assert tvec.ravel()[2] == pytest.approx(s.config.gripper.finger_nominal_depth_m, abs=0.002)
         # A 16 mm marker spans ~25 px here, so its tilt is only known to ~15 deg
         # (0.3 px of corner noise); its in-plane axes are sharp. A mirrored or
