@@ -9,7 +9,9 @@ defaults, and the outputs are compared with ``groundtruth/``:
 - the rig: each camera's position and rotation error;
 - every clock offset's error (the IMU's to the session clock, each camera's);
 - the trajectory (``trajectory.tum``) in the world frame with no alignment:
-  position and rotation RMSE and max;
+  position and rotation RMSE and max, over the frames inside the tasks (what
+  ``agrumi export`` delivers, and what the RMSE target is judged on) and over
+  the whole session (its still start and the tail after the last task too);
 - each task's verdict (``output/verdicts.json``) against its true position
   RMSE: a task marked ``ok`` whose true error is over 1 cm is a miss.
 
@@ -53,7 +55,7 @@ TARGET_RMSE_M = {"paper": 0.003, "occlusion": 0.003, "quick": 0.005}
 OK_MAX_TRUE_RMSE_M = 0.01
 
 
-def run_one(variant: str, seed: int, root: Path, keep: bool, reuse: bool = False) -> dict:
+def run_one(variant: str, seed: int, root: Path, keep: bool, reuse: bool = False, from_stage: str = "segment") -> dict:
     """Simulate one session, run the chain on it, score it against its truth."""
     from agrumi.config import load_session
     from agrumi.evaluation import rig_errors, trajectory_errors
@@ -75,10 +77,15 @@ def run_one(variant: str, seed: int, root: Path, keep: bool, reuse: bool = False
             times["simulate"] = time.perf_counter() - t0
         s = load_session(d)
         truth_tasks = read_json(d / "groundtruth/events.json")["tasks"]
-        for name, fn in (("segment", lambda: run_segment(d)), ("calibrate-rig", lambda: run_calibrate_rig(d)),
-                         ("localize", lambda: run_localize(d)), ("track", lambda: run_track(d))):
+        stages = (("segment", lambda: run_segment(d)), ("calibrate-rig", lambda: run_calibrate_rig(d)),
+                  ("localize", lambda: run_localize(d)), ("track", lambda: run_track(d)))
+        first = [n for n, _ in stages].index(from_stage)
+        for k, (name, fn) in enumerate(stages):
             t0 = time.perf_counter()
-            res = fn()
+            if k >= first:
+                res = fn()
+            else:  # --from-stage: this stage's outputs from an earlier run
+                res = previous_outputs(d, name)
             times[name] = time.perf_counter() - t0
             if name == "segment":
                 found = res.tasks
@@ -110,10 +117,17 @@ def run_one(variant: str, seed: int, root: Path, keep: bool, reuse: bool = False
         verdicts = read_json(d / "output/verdicts.json")["tasks"] if (d / "output/verdicts.json").is_file() else []
         tq = tr.t[inside]
         row["tasks"] = []
+        in_task = np.zeros(len(tq), bool)
         for v in verdicts:
             m = (tq >= v["start_time"]) & (tq <= v["end_time"])
+            in_task |= m
             true = float(np.sqrt(np.mean(ep[m] ** 2)) * 1e3) if m.any() else None
             row["tasks"].append({"index": v["index"], "verdict": v["verdict"], "reasons": v["reasons"], "true_rmse_mm": true})
+        # what export delivers: the frames inside the tasks (the session's
+        # still start and its tail after the last task are never exported)
+        e_t = ep[in_task] if in_task.any() else ep
+        row["task_pos_rmse_mm"] = float(np.sqrt(np.mean(e_t ** 2)) * 1e3)
+        row["task_pos_max_mm"] = float(e_t.max() * 1e3)
     except Exception as e:  # a failed session is a row too: the sweep is about every session
         row["error"] = f"{type(e).__name__}: {e}"
         row["traceback"] = traceback.format_exc()
@@ -121,6 +135,24 @@ def run_one(variant: str, seed: int, root: Path, keep: bool, reuse: bool = False
     if not keep:
         shutil.rmtree(d, ignore_errors=True)
     return row
+
+
+class _Previous:
+    """A stage's result read back from its outputs (only what the scoring uses)."""
+
+    def __init__(self, **kw) -> None:
+        self.__dict__.update(kw)
+
+
+def previous_outputs(d: Path, stage: str):
+    from agrumi.formats import read_json, read_rig_json
+
+    if stage == "segment":
+        tasks = [_Previous(**t) for t in read_json(d / "output/segments.json")["tasks"]]
+        return _Previous(tasks=tasks)
+    if stage == "calibrate-rig":
+        return _Previous(rig={c: T for c, (T, _) in read_rig_json(d / "output/rig.json").items()})
+    return None
 
 
 def within(row: dict) -> dict[str, bool]:
@@ -131,7 +163,7 @@ def within(row: dict) -> dict[str, bool]:
     return {
         "tasks": row.get("tasks_found") == row.get("tasks_true"),
         "offsets": bool(offs) and max(abs(v) for v in offs) <= TARGET_OFFSET_S * 1e3 and not row["dropped"],
-        "rmse": row["pos_rmse_mm"] <= TARGET_RMSE_M.get(row["preset"], 0.005) * 1e3,
+        "rmse": row["task_pos_rmse_mm"] <= TARGET_RMSE_M.get(row["preset"], 0.005) * 1e3,
         # no task marked ok whose true error exceeds 1 cm
         "verdict": not any(t["verdict"] == "ok" and (t["true_rmse_mm"] or 0) > OK_MAX_TRUE_RMSE_M * 1e3 for t in row["tasks"]),
     }
@@ -150,7 +182,8 @@ def fmt_row(r: dict) -> str:
     verd = "".join({"ok": "o", "suspect": "s", "bad": "B"}[t["verdict"]] for t in r["tasks"]) or "-"
     true = ",".join(f"{t['true_rmse_mm']:.0f}" if t["true_rmse_mm"] is not None else "-" for t in r["tasks"])
     return (f"| {r['variant']} | {r['seed']} | {r.get('tasks_found')}/{r.get('tasks_true')} ({r.get('boundary_frames', '-')}) | {rig} | "
-            f"{offs} | {r['pos_rmse_mm']:.1f} ({r['pos_max_mm']:.0f}) | {r['rot_rmse_deg']:.2f} | {verd} [{true}] |")
+            f"{offs} | {r['task_pos_rmse_mm']:.1f} ({r['task_pos_max_mm']:.0f}) | {r['pos_rmse_mm']:.1f} ({r['pos_max_mm']:.0f}) | "
+            f"{r['rot_rmse_deg']:.2f} | {verd} [{true}] |")
 
 
 def pct(x, p):
@@ -158,20 +191,23 @@ def pct(x, p):
 
 
 def summary(rows: list[dict]) -> str:
-    out = ["", "| variant | sessions | pos RMSE median / p90 / worst (mm) | max offset error median / p90 / worst (ms) "
+    out = ["", "| variant | sessions | task-frame pos RMSE median / p90 / worst (mm) | whole-session pos RMSE median / p90 / worst (mm) "
+               "| max offset error median / p90 / worst (ms) "
                "| tasks all found | offsets within 2 ms | RMSE within target | no wrong ok | outside target but flagged |",
-           "|---|---|---|---|---|---|---|---|---|"]
+           "|---|---|---|---|---|---|---|---|---|---|"]
     for variant in list(VARIANTS) + ["all"]:
         rs = [r for r in rows if variant in ("all", r["variant"])]
         if not rs:
             continue
         good = [r for r in rs if "error" not in r]
-        e = [r["pos_rmse_mm"] for r in good]
+        e = [r["task_pos_rmse_mm"] for r in good]
+        es = [r["pos_rmse_mm"] for r in good]
         o = [max(abs(v) for v in r["offset_ms"].values() if v is not None) for r in good]
         w = [within(r) for r in rs]
         outside = [r for r, x in zip(rs, w) if not (x["offsets"] and x["rmse"])]
         share = lambda k: f"{sum(x[k] for x in w)}/{len(rs)}"  # noqa: E731
         out.append(f"| {variant} | {len(rs)} | {pct(e, 50):.2f} / {pct(e, 90):.2f} / {max(e, default=float('nan')):.2f} | "
+                   f"{pct(es, 50):.2f} / {pct(es, 90):.2f} / {max(es, default=float('nan')):.2f} | "
                    f"{pct(o, 50):.2f} / {pct(o, 90):.2f} / {max(o, default=float('nan')):.2f} | {share('tasks')} | "
                    f"{share('offsets')} | {share('rmse')} | {share('verdict')} | {sum(flagged(r) for r in outside)}/{len(outside)} |")
     # how well the verdict predicts the true error, task by task
@@ -196,19 +232,23 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=Path("sweep.json"))
     ap.add_argument("--keep", type=Path, default=None, help="keep the sessions in this folder")
     ap.add_argument("--reuse", action="store_true", help="with --keep: sessions already simulated there are not rendered again")
+    ap.add_argument("--from-stage", default="segment", choices=["segment", "calibrate-rig", "localize", "track"],
+                    help="with --reuse: run the chain from this stage on, the earlier stages' outputs kept from a previous run")
     a = ap.parse_args()
     counts = {"quick": a.quick, "paper": a.paper, **{v: a.variants for v in ("occlusion", "cameras3", "dropout", "storage-occluded")}}
     jobs = [(v, a.seed0 + k) for v, n in counts.items() if a.only is None or v in a.only for k in range(n)]
     root = a.keep or Path(tempfile.mkdtemp(prefix="agrumi-sweep-"))
     root.mkdir(parents=True, exist_ok=True)
     print(f"# sweep: {len(jobs)} sessions in {root}\n")
-    print("| variant | seed | tasks (boundary frames) | rig error | offset errors (ms) | pos RMSE (max) mm | rot RMSE deg "
+    print("| variant | seed | tasks (boundary frames) | rig error | offset errors (ms) | task-frame pos RMSE (max) mm "
+          "| whole-session pos RMSE (max) mm | rot RMSE deg "
           "| verdicts [true task RMSE mm] |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     rows = []
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
-        for row in pool.map(run_one, *zip(*jobs), [root] * len(jobs), [a.keep is not None] * len(jobs), [a.reuse] * len(jobs)):
+        for row in pool.map(run_one, *zip(*jobs), [root] * len(jobs), [a.keep is not None] * len(jobs), [a.reuse] * len(jobs),
+                             [a.from_stage] * len(jobs)):
             rows.append(row)
             print(fmt_row(row), flush=True)
             a.json.write_text(json.dumps({"rows": rows}, indent=1))
