@@ -62,10 +62,12 @@ MIN_ROLL_RMS_RAD_S = 0.3
 #: an IMU offset estimate worse than this is not trusted over session.yaml's (s)
 MAX_IMU_OFFSET_STD_S = 0.01
 #: a cross-check disagrees when it is this many of its sigmas off, and at least
-#: CHECK_MIN_S: the checks catch a wrong candidate (50 ms or more off), and
-#: the storage marker's place was seen 20 ms off with a 2 ms sigma on a
-#: correct clock; only checks with a sigma under CHECK_MAX_STD_S can warn
-CHECK_SIGMAS, CHECK_MIN_S, CHECK_MAX_STD_S = 4.0, 0.03, 0.005
+#: CHECK_MIN_S: the checks catch a wrong candidate (on repeated motion, a
+#: twist or more away: hundreds of ms to seconds). On correct clocks they were
+#: seen up to 48 ms off in 3 of 16 varied layouts (the storage marker's place;
+#: two cameras' positions, which a rig error biases), hence 100 ms; only
+#: checks with a sigma under CHECK_MAX_STD_S can warn
+CHECK_SIGMAS, CHECK_MIN_S, CHECK_MAX_STD_S = 4.0, 0.1, 0.005
 #: the attitude refinement searches this far around the rates' estimate, at least (s)
 REFINE_SPAN_S = 0.01
 #: and the integrated gyro is compared with the poses over windows this long (s)

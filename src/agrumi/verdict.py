@@ -28,8 +28,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: a median normalised pose residual above these (chi-square per dof) is suspect / bad
-RESIDUAL_SUSPECT, RESIDUAL_BAD = 4.0, 12.0
+#: a median normalised pose residual above these (chi-square per dof) is suspect / bad.
+#: The median of chi-square(6)/6 is 0.89 when the model holds; over the sweep's
+#: 100 tasks none within 5 mm of the truth had either median above 1.5, and
+#: an 11 mm task (two clocks 5-7 ms off, nothing else out) sat at 2.0 / 2.7
+RESIDUAL_SUSPECT, RESIDUAL_BAD = 1.6, 12.0
 #: the share of task frames within 0.2 s of an accepted pose, below these
 COVERAGE_SUSPECT, COVERAGE_BAD = 0.6, 0.3
 #: the longest stretch without a pose (s), above these
@@ -48,7 +51,10 @@ STORAGE_SUSPECT_M, STORAGE_BAD_M = 0.03, 0.06
 MIN_TASK_POSES = 10
 #: a camera's place in the rig (position 1-sigma, rig.json), when RIG_SHARE or
 #: more of the task's poses come from it
-RIG_STD_SUSPECT_M, RIG_STD_BAD_M = 0.008, 0.03
+#: (bad: a rig placed to +-12 mm or worse cannot be trusted to give a task
+#: within 1 cm; paper seeds 103, 104 of the sweep: sigmas 15 and 13 mm, true
+#: errors 25 and 42 mm, tasks 13-30 mm off with every other check fine)
+RIG_STD_SUSPECT_M, RIG_STD_BAD_M = 0.008, 0.012
 RIG_SHARE = 0.2
 
 
