@@ -72,21 +72,3 @@ def test_demo_reports_the_session_it_made(demo_result):
     ev = demo_result.evaluation
     assert set(ev.methods) == {"smoother", "eskf", "rl", "markers"} and len(ev.methods["smoother"]["tasks"]) == 2
     assert (demo_result.session / "output/figures/errors.png").is_file()
-
-
-def test_argument_ranges_are_checked_before_any_work(tmp_path):
-    """A number out of its range is refused by the argument parser (exit 2, the
-    option named), before a file is read or written (issue 16: --max-imu-gap -1
-    was taken, then failed with advice to raise it)."""
-    cases = [
-        (["track", str(tmp_path), "--max-imu-gap", "-1"], "--max-imu-gap"),
-        (["track", str(tmp_path), "--max-imu-gap", "0"], "--max-imu-gap"),
-        (["simulate", str(tmp_path / "s"), "--cameras", "7"], "--cameras"),
-        (["simulate", str(tmp_path / "s"), "--finger-dropout", "1.5"], "--finger-dropout"),
-        (["fuse", "--imu", "a.csv", "--poses", "b.csv", "-o", str(tmp_path / "o.tum"), "--pos-std", "0"], "--pos-std"),
-        (["export", str(tmp_path), "-o", str(tmp_path / "d.zarr.zip"), "--min-frames", "0"], "--min-frames"),
-    ]
-    for args, option in cases:
-        r = runner.invoke(app, args)
-        assert r.exit_code == 2 and option in r.output and "Traceback" not in r.output, (args, r.output)
-    assert not any(tmp_path.iterdir())  # nothing was written

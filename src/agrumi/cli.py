@@ -74,13 +74,6 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
-def _positive(value: float | None) -> float | None:
-    """A typer callback: a number that must be above zero (typer's ``min`` is inclusive)."""
-    if value is not None and not value > 0:
-        raise typer.BadParameter(f"{value:g} is not above 0")
-    return value
-
-
 @app.callback()
 def main(version: Optional[bool] = typer.Option(None, "--version", callback=_version, is_eager=True, help="Show the version.")) -> None:
     """agrumi: from one continuous on-board video to training-ready task samples."""
@@ -91,9 +84,9 @@ def simulate(
     out_dir: Path = typer.Argument(..., help="Folder to write the session into."),
     preset: str = typer.Option("quick", help="quick (tests, ~15 s), paper (the paper's experiment) or occlusion (paper, every external camera blind 1 s in every 5 s)."),
     seed: int = typer.Option(0, help="Random seed: the same seed gives the same session."),
-    tasks: Optional[int] = typer.Option(None, min=1, help="Number of apples to harvest (default: the preset's)."),
-    cameras: Optional[int] = typer.Option(None, min=1, max=4, help="Number of external cameras (default 2, at most 4)."),
-    finger_dropout: Optional[float] = typer.Option(None, min=0.0, max=1.0, help="Fraction of frames with unreadable finger markers."),
+    tasks: Optional[int] = typer.Option(None, help="Number of apples to harvest (default: the preset's)."),
+    cameras: Optional[int] = typer.Option(None, help="Number of external cameras (default 2, at most 4)."),
+    finger_dropout: Optional[float] = typer.Option(None, help="Fraction of frames with unreadable finger markers."),
     storage_occluded: bool = typer.Option(False, "--storage-occluded", help="A leaf sways in front of the storage marker."),
     overwrite: bool = typer.Option(False, help="Replace OUT_DIR if it is not empty."),
     quiet: bool = QuietOpt,
@@ -146,7 +139,7 @@ def _print_tasks(r) -> None:
 def calibrate_rig(
     session: Path = typer.Argument(..., help="Session folder (or its session.yaml)."),
     refine: bool = typer.Option(False, "--refine", help="Then a bundle adjustment over tag and body-marker corners."),
-    frames: int = typer.Option(60, min=1, help="Frames per external camera to read the tags in."),
+    frames: int = typer.Option(60, help="Frames per external camera to read the tags in."),
     quiet: bool = QuietOpt,
 ) -> None:
     """Put the external cameras in one frame from the AprilTags under them (output/rig.json)."""
@@ -212,7 +205,7 @@ def localize(
 def track(
     session: Path = typer.Argument(..., help="Session folder (or its session.yaml)."),
     method: str = typer.Option("smoother", help="smoother (ESKF + RTS, the default), eskf (forward only), rl (robot_localization's EKF, the paper's method) or markers (interpolated marker poses)."),
-    max_imu_gap: float = typer.Option(0.1, callback=_positive, help="Longest IMU gap (s) accepted; a longer one is an error."),
+    max_imu_gap: float = typer.Option(0.1, help="Longest IMU gap (s) accepted; a longer one is an error."),
     refine_rig: bool = typer.Option(False, "--refine-rig", help="Re-pose each camera but the first against the IMU and the other cameras' fused trajectory (helps a rig without calibrate-rig --refine); writes output/rig_refined.json."),
     quiet: bool = QuietOpt,
 ) -> None:
@@ -293,15 +286,15 @@ def fuse(
     imu_extrinsic: Optional[str] = typer.Option(None, help="The IMU's pose in the body frame: x,y,z,qx,qy,qz,qw (default identity)."),
     time_offset: float = typer.Option(0.0, help="IMU time minus pose time (s); with --estimate-time-offset, the starting guess."),
     estimate_time_offset: bool = typer.Option(False, "--estimate-time-offset", help="Find the offset from the gyro against the poses' rotation."),
-    offset_search: float = typer.Option(1.0, callback=_positive, help="With --estimate-time-offset: search +- this many seconds around --time-offset."),
-    gyro_noise: Optional[float] = typer.Option(None, callback=_positive, help="Gyro noise density (rad/s/sqrt(Hz)); default UMI's GoPro value, 1.5e-3."),
-    accel_noise: Optional[float] = typer.Option(None, callback=_positive, help="Accelerometer noise density (m/s^2/sqrt(Hz)); default 1.7e-2."),
-    gyro_walk: Optional[float] = typer.Option(None, callback=_positive, help="Gyro bias random walk (rad/s^2/sqrt(Hz)); default 5e-5."),
-    accel_walk: Optional[float] = typer.Option(None, callback=_positive, help="Accelerometer bias random walk (m/s^3/sqrt(Hz)); default 5.5e-3."),
-    pos_std: float = typer.Option(0.002, callback=_positive, help="Position std (m) of poses without covariance columns."),
-    rot_std: float = typer.Option(0.2, callback=_positive, help="Rotation std (deg) of poses without covariance columns."),
-    rate: Optional[float] = typer.Option(None, callback=_positive, help="Output at this rate (Hz) over the poses' span instead of at the pose timestamps."),
-    max_imu_gap: float = typer.Option(0.1, callback=_positive, help="Longest IMU gap (s) accepted; a longer one is an error."),
+    offset_search: float = typer.Option(1.0, help="With --estimate-time-offset: search +- this many seconds around --time-offset."),
+    gyro_noise: Optional[float] = typer.Option(None, help="Gyro noise density (rad/s/sqrt(Hz)); default UMI's GoPro value, 1.5e-3."),
+    accel_noise: Optional[float] = typer.Option(None, help="Accelerometer noise density (m/s^2/sqrt(Hz)); default 1.7e-2."),
+    gyro_walk: Optional[float] = typer.Option(None, help="Gyro bias random walk (rad/s^2/sqrt(Hz)); default 5e-5."),
+    accel_walk: Optional[float] = typer.Option(None, help="Accelerometer bias random walk (m/s^3/sqrt(Hz)); default 5.5e-3."),
+    pos_std: float = typer.Option(0.002, help="Position std (m) of poses without covariance columns."),
+    rot_std: float = typer.Option(0.2, help="Rotation std (deg) of poses without covariance columns."),
+    rate: Optional[float] = typer.Option(None, help="Output at this rate (Hz) over the poses' span instead of at the pose timestamps."),
+    max_imu_gap: float = typer.Option(0.1, help="Longest IMU gap (s) accepted; a longer one is an error."),
     quality: Optional[Path] = typer.Option(None, help="Also write t,pos_std_m,rot_std_deg,since_update_s to this CSV."),
     quiet: bool = QuietOpt,
 ) -> None:
@@ -344,7 +337,7 @@ def ape(
     format: str = typer.Option("tum", "--format", help="tum, euroc, umi (camera_trajectory.csv) or motive (OptiTrack CSV)."),
     est_format: Optional[str] = typer.Option(None, help="The estimate's format, if it differs from --format."),
     align: str = typer.Option("se3", help="se3 (Umeyama), sim3 (with scale, monocular SLAM) or none."),
-    max_diff: float = typer.Option(0.01, callback=_positive, help="Largest time difference (s) of associated poses."),
+    max_diff: float = typer.Option(0.01, help="Largest time difference (s) of associated poses."),
     sync: str = typer.Option("nearest", help="nearest (evo's association) or interpolate (the reference read at the estimate's instants)."),
     offset: Optional[float] = typer.Option(0.0, help="Added to the estimate's times (s)."),
     estimate_offset: bool = typer.Option(False, "--estimate-offset", help="Estimate the offset from the angular speeds instead."),
@@ -380,7 +373,7 @@ def evaluate(
     estimate_orbslam_offset: bool = typer.Option(False, "--estimate-orbslam-offset", help="Estimate it from the angular speeds."),
     estimate: list[str] = typer.Option([], help="Another estimate: NAME=FILE or NAME=FILE:FORMAT (repeatable)."),
     align: str = typer.Option("se3", help="Alignment of ORB-SLAM3 and the other estimates (agrumi's own: none)."),
-    max_diff: float = typer.Option(0.01, callback=_positive, help="Largest time difference (s) of associated poses."),
+    max_diff: float = typer.Option(0.01, help="Largest time difference (s) of associated poses."),
     quiet: bool = QuietOpt,
 ) -> None:
     """Every method per task and over the session against the reference: output/evaluation.json and output/figures/."""
@@ -533,10 +526,10 @@ def export(
     sessions: list[Path] = typer.Argument(..., help="Session folders (each segmented and tracked)."),
     output: Path = typer.Option(..., "--output", "-o", help="umi: the replay buffer, e.g. dataset.zarr.zip; lerobot: a folder."),
     format: str = typer.Option("umi", "--format", help="umi (UMI's zarr replay buffer) or lerobot (LeRobotDataset v3.0)."),
-    max_pos_std: float = typer.Option(0.01, callback=_positive, help="Drop a task whose fused position std exceeds this anywhere (m)."),
-    max_gap: float = typer.Option(2.0, callback=_positive, help="Drop a task that goes longer than this without a marker pose (s)."),
-    max_lost: int = typer.Option(10, min=0, help="Drop a task with more frames outside the marker poses' span (UMI: 10)."),
-    min_frames: int = typer.Option(24, min=1, help="Drop a task shorter than this (frames; UMI's min_episode_length)."),
+    max_pos_std: float = typer.Option(0.01, help="Drop a task whose fused position std exceeds this anywhere (m)."),
+    max_gap: float = typer.Option(2.0, help="Drop a task that goes longer than this without a marker pose (s)."),
+    max_lost: int = typer.Option(10, help="Drop a task with more frames outside the marker poses' span (UMI: 10)."),
+    min_frames: int = typer.Option(24, help="Drop a task shorter than this (frames; UMI's min_episode_length)."),
     out_res: str = typer.Option("224,224", help="Image width,height."),
     compression_level: int = typer.Option(99, help="JPEG XL level of the umi images (UMI: 99, lossy)."),
     mirror: str = typer.Option("keep", help="keep, mask (UMI's --no_mirror) or swap (UMI's --mirror_swap) the gripper's mirrors."),
