@@ -633,6 +633,12 @@ def read_tag_detection_pkl(path: str | Path) -> list[dict]:
 
 
 # -- rig.json --------------------------------------------------------------------------
+def position_std_m(cov_6x6: np.ndarray) -> float:
+    """A rig camera's position 1-sigma (m): the root of its covariance's
+    position trace (rig.json's ``position_std_m``)."""
+    return float(np.sqrt(max(np.trace(np.asarray(cov_6x6)[:3, :3]), 0.0)))
+
+
 def write_rig_json(path: str | Path, cameras: dict[str, tuple[np.ndarray, float | None, dict]],
                    covariances: dict[str, np.ndarray | None] | None = None, **extra: Any) -> None:
     """``{"cameras": {name: {"T_world_cam": 4x4, "clock_offset": s | null, "residual": {...}}}, ...extra}``,
@@ -647,7 +653,7 @@ def write_rig_json(path: str | Path, cameras: dict[str, tuple[np.ndarray, float 
             cov = covariances.get(n)
             cov = None if cov is None else np.asarray(cov, dtype=float)
             c["cov_6x6"] = None if cov is None else cov.tolist()
-            c["position_std_m"] = None if cov is None else float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))
+            c["position_std_m"] = None if cov is None else position_std_m(cov)
             c["rotation_std_deg"] = None if cov is None else float(np.degrees(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0))))
         out[n] = c
     write_json(path, {"cameras": out, **extra})

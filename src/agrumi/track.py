@@ -230,7 +230,7 @@ def load_track_inputs(session_path: str | Path, max_imu_gap_s: float = 0.1) -> T
                        NoiseModel(nz.gyro_noise_density, nz.accel_noise_density, nz.gyro_random_walk, nz.accel_random_walk),
                        frame_times, video_rotation(session, len(frame_times)),
                        {c: ambiguous_poses(marker_poses, c) for c in sorted(marker_poses)},
-                       {c: float(np.sqrt(max(np.trace(v[:3, :3]), 0.0))) for c, v in rig_cov.items() if v is not None})
+                       {c: formats.position_std_m(v) for c, v in rig_cov.items() if v is not None})
 
 
 def video_rotation(session: Session, n_frames: int) -> np.ndarray | None:
