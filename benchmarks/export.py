@@ -23,7 +23,7 @@ from pathlib import Path
 
 from common import demo_session, timed
 
-from agrumi import formats
+from agrumi import io
 from agrumi.config import load_session
 from agrumi.video import VideoReader
 
@@ -36,7 +36,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = a.session or demo_session(Path(tmp) / "paper")
         s = load_session(root)
-        seg = formats.read_json(s.output / "segments.json")
+        seg = io.read_json(s.output / "segments.json")
         frames = sum(t["end_frame"] - t["start_frame"] for t in seg["tasks"] if t["complete"])
         last = max(t["end_frame"] for t in seg["tasks"] if t["complete"])
 

@@ -31,7 +31,7 @@ from common import demo_session
 
 from agrumi.config import load_session
 from agrumi.evaluation import ape, interpolate_poses, trajectory_errors
-from agrumi.formats import read_json, read_rig_json, read_tum
+from agrumi.io import read_json, read_rig_json, read_tum
 from agrumi.fusion import ImuSamples
 from agrumi.fusion_rl import RlOptions, fuse_rl
 from agrumi.track import METHODS, load_track_inputs, measurements, run_track, track_with

@@ -29,7 +29,7 @@ from agrumi.evaluation import (
     rig_errors,
     trajectory_errors,
 )
-from agrumi.formats import read_rig_json, read_tum
+from agrumi.io import read_rig_json, read_tum
 from agrumi.localize import localize_frames
 from agrumi.rig import run_calibrate_rig
 from agrumi.sim.session import simulate

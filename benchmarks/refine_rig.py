@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from agrumi import formats
+from agrumi import io
 from agrumi.pipeline import track_errors
 from agrumi.track import (
     apply_extrinsics,
@@ -64,8 +64,8 @@ def main() -> None:
             refined = dataclasses.replace(inputs, cameras=apply_extrinsics(inputs.cameras, corr))
             e0 = track_errors(inputs.session, track_with(inputs, off, "smoother"))
             e1 = track_errors(inputs.session, track_with(refined, off, "smoother"))
-            rig = formats.read_json(root / "output/rig.json")["method"]
-            est, gt = formats.read_rig_json(root / "output/rig.json"), formats.read_rig_json(root / "groundtruth/rig.json")
+            rig = io.read_json(root / "output/rig.json")["method"]
+            est, gt = io.read_rig_json(root / "output/rig.json"), io.read_rig_json(root / "groundtruth/rig.json")
             for cam, c in corr.items():
                 b = pose_error(est[cam][0], gt[cam][0])
                 f = pose_error(c["T_correction"] @ est[cam][0], gt[cam][0])

@@ -145,7 +145,7 @@ def main() -> None:
 
 def accuracy(root: Path) -> None:
     """run_segment on the session against its ground truth."""
-    from agrumi.formats import read_csv, read_json, read_tum
+    from agrumi.io import read_csv, read_json, read_tum
     from agrumi.segment import run_segment
 
     r = run_segment(root)

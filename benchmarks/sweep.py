@@ -59,7 +59,7 @@ def run_one(variant: str, seed: int, root: Path, keep: bool, reuse: bool = False
     """Simulate one session, run the chain on it, score it against its truth."""
     from agrumi.config import load_session
     from agrumi.evaluation import rig_errors, trajectory_errors
-    from agrumi.formats import read_json, read_rig_json, read_tum
+    from agrumi.io import read_json, read_rig_json, read_tum
     from agrumi.localize import run_localize
     from agrumi.rig import run_calibrate_rig
     from agrumi.segment import run_segment
@@ -145,7 +145,7 @@ class _Previous:
 
 
 def previous_outputs(d: Path, stage: str):
-    from agrumi.formats import read_json, read_rig_json
+    from agrumi.io import read_json, read_rig_json
 
     if stage == "segment":
         tasks = [_Previous(**t) for t in read_json(d / "output/segments.json")["tasks"]]

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from agrumi.camera import UMI_GOPRO_2_7K, FisheyeCamera, PinholeCamera
-from agrumi.formats import read_openicc_intrinsics
+from agrumi.io import read_openicc_intrinsics
 
 
 def test_fisheye_round_trip_over_the_whole_image_circle():

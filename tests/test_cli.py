@@ -10,7 +10,7 @@ import sys
 from typer.testing import CliRunner
 
 from agrumi.cli import app
-from agrumi.formats import read_tum
+from agrumi.io import read_tum
 from agrumi.sim.session import simulate
 
 runner = CliRunner()

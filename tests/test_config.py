@@ -9,7 +9,7 @@ import yaml
 from agrumi.camera import UMI_GOPRO_2_7K, PinholeCamera
 from agrumi.config import load_session, validate_config
 from agrumi.errors import ConfigError
-from agrumi.formats import write_openicc_intrinsics, write_pinhole_intrinsics
+from agrumi.io import write_openicc_intrinsics, write_pinhole_intrinsics
 from agrumi.imu import UMI_GOPRO_T_IMU_CAM
 
 IDENTITY = {"translation": [0.0, 0.0, 0.0], "rotation_xyzw": [0.0, 0.0, 0.0, 1.0]}

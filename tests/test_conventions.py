@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from agrumi.config import load_session
-from agrumi.formats import read_csv
+from agrumi.io import read_csv
 from agrumi.geometry import invert, look_at, pose_from_transform, transform_from_pose
 from agrumi.markers import aruco_detector, aruco_object_corners, detect_aruco
 from agrumi.sim.scene import finger_marker_poses

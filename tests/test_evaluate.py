@@ -13,7 +13,7 @@ from agrumi.cli import app
 from agrumi.errors import AgrumiError, FormatError
 from agrumi.evaluate import Trajectory, compare, run_ape, run_evaluate, summary
 from agrumi.evaluation import associate, estimate_offset
-from agrumi.formats import (
+from agrumi.io import (
     read_euroc_groundtruth,
     read_json,
     read_motive_csv,
@@ -112,7 +112,7 @@ def test_evaluate_reads_orbslam_and_other_estimates(demo_result, tmp_path):
     """An ORB-SLAM3 camera_trajectory.csv in its own frame and clock (shifted by
     0.25 s, lost rows included) is aligned, its offset estimated, and scored
     like the smoother it was made from; an extra TUM estimate too."""
-    from agrumi.formats import read_tum, write_umi_camera_trajectory
+    from agrumi.io import read_tum, write_umi_camera_trajectory
 
     root = demo_result.session
     t, xyz, q = read_tum(root / "output/trajectory.tum")
@@ -272,7 +272,7 @@ def test_evaluate_against_mocap_of_a_rigid_body(demo_result, tmp_path):
     """A mocap file of markers 12 cm off the camera (Motive-like: the rigid
     body's pose, not the camera's): with the hand-eye given, evaluate gives the
     ground truth's numbers; estimated, it finds the offset within 1 cm and 1 deg."""
-    from agrumi.formats import read_tum
+    from agrumi.io import read_tum
 
     root = demo_result.session
     t, xyz, q = read_tum(s_gt(root))

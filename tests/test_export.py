@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from agrumi import formats
+from agrumi import io
 from agrumi.config import load_session
 from agrumi.errors import AgrumiError
 from agrumi.export import (
@@ -44,7 +44,7 @@ def test_umi_replay_buffer_round_trip(quick_session, umi_export):
 
     res, out = umi_export
     register_codecs()
-    tasks = [t for t in formats.read_json(quick_session / "output/segments.json")["tasks"] if t["complete"]]
+    tasks = [t for t in io.read_json(quick_session / "output/segments.json")["tasks"] if t["complete"]]
     assert res.episodes == len(tasks) >= 2 and not res.usage[0].dropped
     lengths = [t["end_frame"] - t["start_frame"] for t in tasks]
     store = zarr.storage.ZipStore(out, mode="r")
@@ -66,13 +66,13 @@ def test_umi_replay_buffer_round_trip(quick_session, umi_export):
         cfg = json.loads(z.read("data/camera0_rgb/.zarray"))["compressor"]
         assert json.loads(z.read("data/robot0_eef_pos/.zarray"))["compressor"] is None
     assert cfg["id"] == "imagecodecs_jpegxl" and cfg["level"] == 99 and cfg["lossless"] is False
-    assert set(cfg) - {"id"} <= set(formats.UMI_JPEGXL_KEYS)
+    assert set(cfg) - {"id"} <= set(io.UMI_JPEGXL_KEYS)
     # poses: the fused TCP at the task frames
-    _, xyz, q = formats.read_tum(quick_session / "output/tcp_trajectory.tum")
+    _, xyz, q = io.read_tum(quick_session / "output/tcp_trajectory.tum")
     rv = Rotation.from_quat(q).as_rotvec()
     pos, rot = data["robot0_eef_pos"][:], data["robot0_eef_rot_axis_angle"][:]
     start, end = data["robot0_demo_start_pose"][:], data["robot0_demo_end_pose"][:]
-    width = formats.read_csv(quick_session / "output/signals.csv", ["width_m"])["width_m"]
+    width = io.read_csv(quick_session / "output/signals.csv", ["width_m"])["width_m"]
     b = 0
     for t, n in zip(tasks, lengths):
         a0, a1 = t["start_frame"], t["end_frame"]
@@ -86,7 +86,7 @@ def test_umi_replay_buffer_round_trip(quick_session, umi_export):
     assert 0.0 < np.nanmin(width) and np.nanmax(data["robot0_gripper_width"][:]) < 0.1  # metres
     # images: the same processing of the same frames, decoded from JPEG XL
     s = load_session(quick_session)
-    det = formats.read_tag_detection_pkl(quick_session / "output/tag_detection.pkl")
+    det = io.read_tag_detection_pkl(quick_session / "output/tag_detection.pkl")
     polys = [np.asarray(p) for p in s.config.onboard.mask_polygons]
     f0 = tasks[1]["start_frame"]
     wanted = {f0: lengths[0], f0 + 37: lengths[0] + 37}
@@ -112,9 +112,9 @@ def test_umi_dataset_plan(quick_session, umi_export):
     plan_path = quick_session / "output/umi/dataset_plan.pkl"
     assert res.plans == [plan_path]
     plan = pickle.loads(plan_path.read_bytes())
-    tasks = [t for t in formats.read_json(quick_session / "output/segments.json")["tasks"] if t["complete"]]
+    tasks = [t for t in io.read_json(quick_session / "output/segments.json")["tasks"] if t["complete"]]
     assert len(plan) == len(tasks)
-    _, xyz, q = formats.read_tum(quick_session / "output/tcp_trajectory.tum")
+    _, xyz, q = io.read_tum(quick_session / "output/tcp_trajectory.tum")
     demos = plan_path.parent / "demos"
     for ep, t in zip(plan, tasks):
         (g,), (cam,) = ep["grippers"], ep["cameras"]
@@ -150,7 +150,7 @@ def test_lerobot_export_agrees_with_itself(quick_session, tmp_path):
     state = np.stack(data.column("observation.state").to_numpy(zero_copy_only=False))
     action = np.stack(data.column("action").to_numpy(zero_copy_only=False))
     assert np.array_equal(data.column("index").to_numpy(), np.arange(data.num_rows))
-    tasks = [t for t in formats.read_json(quick_session / "output/segments.json")["tasks"] if t["complete"]]
+    tasks = [t for t in io.read_json(quick_session / "output/segments.json")["tasks"] if t["complete"]]
     key = "observation.images.gripper"
     for k, e in enumerate(eps):
         m = ep_idx == k
@@ -164,7 +164,7 @@ def test_lerobot_export_agrees_with_itself(quick_session, tmp_path):
         assert json.loads(e["agrumi/triggers"])["grasp_frame"] == tasks[k]["grasp_frame"]
         assert e["tasks"] == [load_session(quick_session).config.task]
     # the TCP position and width in the state are the UMI export's
-    _, xyz, _ = formats.read_tum(quick_session / "output/tcp_trajectory.tum")
+    _, xyz, _ = io.read_tum(quick_session / "output/tcp_trajectory.tum")
     np.testing.assert_allclose(state[ep_idx == 0][:, :3], xyz[tasks[0]["start_frame"]:tasks[0]["end_frame"]], atol=1e-6)
     # tasks: the string is the index, as lerobot reads it
     import pandas as pd
@@ -203,9 +203,9 @@ def test_export_names_the_missing_stage(quick_session, tmp_path):
     s = tmp_path / "s"
     shutil.copytree(quick_session, s, ignore=shutil.ignore_patterns("umi", "figures", "*.png"))
     # an incomplete task is dropped, and the report says so
-    seg = formats.read_json(s / "output/segments.json")
+    seg = io.read_json(s / "output/segments.json")
     seg["tasks"][0]["complete"] = False
-    formats.write_json(s / "output/segments.json", seg)
+    io.write_json(s / "output/segments.json", seg)
     r = run_export([s], tmp_path / "c.zarr.zip", options=ExportOptions(out_res=(32, 32)))
     assert r.episodes == len(seg["tasks"]) - 1 and r.usage[0].dropped[0][0] == 0
     assert "incomplete" in r.usage[0].dropped[0][1] and 0 < r.used_ratio < 1

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from agrumi.errors import FormatError
-from agrumi.formats import (
+from agrumi.io import (
     atomic_path,
     read_imu_json,
     read_tum,

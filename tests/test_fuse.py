@@ -12,7 +12,7 @@ from agrumi.cli import app
 from agrumi.config import load_session
 from agrumi.errors import AgrumiError
 from agrumi.evaluation import interpolate_poses, trajectory_errors
-from agrumi.formats import (
+from agrumi.io import (
     POSE_STD_COLUMNS,
     read_imu_json,
     read_json,

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from agrumi.cli import app
 from agrumi.errors import FormatError
-from agrumi.formats import read_csv, read_imu_json, read_json
+from agrumi.io import read_csv, read_imu_json, read_json
 from agrumi.gopro import read_gopro_telemetry
 
 #: the timing the issue asks: STMP cameras within 1 ms, HERO5 (a fit) within 5 ms

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from agrumi.cli import app
 from agrumi.errors import AgrumiError
-from agrumi.formats import read_yaml, write_yaml
+from agrumi.io import read_yaml, write_yaml
 from agrumi.realdata import run_check, run_init
 
 
@@ -85,7 +85,7 @@ def test_calibrate_camera_on_a_simulated_charuco_video(tmp_path):
 
     from agrumi.calibrate import BoardSpec
     from agrumi.camera import PinholeCamera
-    from agrumi.formats import read_pinhole_intrinsics
+    from agrumi.io import read_pinhole_intrinsics
     from agrumi.sim.external import render_board_video
 
     true = PinholeCamera(width=640, height=360, fx=350.0, fy=351.0, cx=322.0, cy=178.0, dist=(-0.08, 0.05, 0.0003, -0.0002, 0.0))
@@ -122,7 +122,7 @@ def test_init_from_umi_then_segment_and_evaluate(quick_session, tmp_path):
     import numpy as np
     from scipy.spatial.transform import Rotation
 
-    from agrumi.formats import read_json, read_tum, write_umi_camera_trajectory
+    from agrumi.io import read_json, read_tum, write_umi_camera_trajectory
     from agrumi.realdata import run_init_from_umi
     from agrumi.segment import run_segment
 

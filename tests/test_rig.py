@@ -20,7 +20,7 @@ from agrumi.evaluation import (
     rig_errors,
     trajectory_errors,
 )
-from agrumi.formats import read_marker_poses, read_rig_json, read_tum
+from agrumi.io import read_marker_poses, read_rig_json, read_tum
 from agrumi.geometry import transform_from_pose
 
 
@@ -85,7 +85,7 @@ def test_rig_matches_the_ground_truth(rig_run):
 
 
 def test_rig_json_holds_poses_and_residuals(rig_run, quick_session):
-    from agrumi.formats import read_json
+    from agrumi.io import read_json
 
     data = read_json(quick_session / "output/rig.json")
     for name in ("cam0", "cam1"):
@@ -133,7 +133,7 @@ def test_rig_json_holds_the_covariances_and_old_files_read(rig_run, quick_sessio
     import json
 
     from agrumi.errors import FormatError
-    from agrumi.formats import read_json, read_rig_covariances
+    from agrumi.io import read_json, read_rig_covariances
     from agrumi.rig import covariance_stds
 
     path = quick_session / "output/rig.json"
@@ -159,7 +159,7 @@ def test_heldout_selection_keeps_the_lower_score_and_records_it(rig_run, quick_s
     method is the one with the lower held-out RMS (the adjustment on ties within 5 %), and rig.json says which and
     both scores (measured on the tests' session: 0.372 px for the adjustment, 0.364 px for Nelder-Mead, over 94
     views: a tie, so the adjustment, whose true error is half Nelder-Mead's, is kept)."""
-    from agrumi.formats import read_json
+    from agrumi.io import read_json
     from agrumi.rig import HELDOUT_TOLERANCE, METHOD_BA, METHOD_NM
 
     r = rig_run["refined"]
@@ -200,7 +200,7 @@ def test_a_worse_bundle_adjustment_is_rejected_and_said(quick_session, tmp_path,
     from typer.testing import CliRunner
 
     from agrumi.cli import app
-    from agrumi.formats import read_json
+    from agrumi.io import read_json
 
     real = rig_module.refine_rig
 

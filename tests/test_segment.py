@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from agrumi.errors import InputError
-from agrumi.formats import read_csv, read_json, read_tag_detection_pkl, read_tum
+from agrumi.io import read_csv, read_json, read_tag_detection_pkl, read_tum
 from agrumi.segment import run_segment, umi_gripper_width
 from agrumi.sim.session import simulate
 

@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from agrumi.config import load_session
-from agrumi.formats import read_csv, read_imu_json, read_json, read_tum
+from agrumi.io import read_csv, read_imu_json, read_json, read_tum
 from agrumi.geometry import invert, transform_from_pose
 from agrumi.imu import noise_std_discrete
 from agrumi.markers import (

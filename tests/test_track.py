@@ -10,7 +10,7 @@ from agrumi.cli import app
 from agrumi.config import load_session
 from agrumi.errors import InputError
 from agrumi.evaluation import interpolate_poses, trajectory_errors
-from agrumi.formats import (
+from agrumi.io import (
     read_csv,
     read_imu_json,
     read_json,
@@ -397,7 +397,7 @@ def test_track_repose_a_camera_that_disagrees_with_the_rig(tmp_path, quick_sessi
 
     from scipy.spatial.transform import Rotation
 
-    from agrumi.formats import write_rig_json
+    from agrumi.io import write_rig_json
     from agrumi.localize import run_localize
 
     s = load_session(quick_session)

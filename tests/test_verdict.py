@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 
-from agrumi.formats import read_json, read_rig_json
+from agrumi.io import read_json, read_rig_json
 from agrumi.track import load_track_inputs, task_verdicts, timed_inputs, track_with
 from agrumi.verdict import TaskEvidence, storage_in_world, task_verdict
 

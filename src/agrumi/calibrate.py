@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import formats
+from . import io
 from .camera import PinholeCamera
 from .errors import InputError
 from .markers import aruco_dictionary
@@ -89,5 +89,5 @@ def run_calibrate_camera(video: str | Path, out: str | Path, spec: BoardSpec = B
                 frames.append(f)
             progress("calibrate-camera", k + 1, n)
     cam, rms, used = calibrate_charuco(frames, spec, fit_k3=fit_k3)
-    formats.write_pinhole_intrinsics(out, cam)
+    io.write_pinhole_intrinsics(out, cam)
     return CalibrationResult(cam, rms, used, len(frames), out)

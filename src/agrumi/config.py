@@ -303,12 +303,12 @@ class Session:
 
     def onboard_camera(self, width: int, height: int):
         """The on-board fisheye at the video's resolution (scaled as UMI does)."""
-        from .formats import read_openicc_intrinsics
+        from .io import read_openicc_intrinsics
 
         return read_openicc_intrinsics(self.path(self.config.onboard.intrinsics)).scaled(width, height)
 
     def external_camera(self, name: str):
-        from .formats import read_pinhole_intrinsics
+        from .io import read_pinhole_intrinsics
 
         return read_pinhole_intrinsics(self.path(self.config.external_cameras[name].intrinsics))
 
@@ -316,7 +316,7 @@ class Session:
 def load_session(path: str | Path) -> Session:
     """Load and validate ``SESSION/session.yaml`` (``path`` is the folder or the file),
     including the calibration files it points to."""
-    from .formats import read_openicc_intrinsics, read_pinhole_intrinsics, read_yaml
+    from .io import read_openicc_intrinsics, read_pinhole_intrinsics, read_yaml
 
     p = Path(path)
     file = p / "session.yaml" if p.is_dir() else p

@@ -1,5 +1,5 @@
 """``agrumi evaluate`` and ``agrumi ape``: trajectories against a reference, per
-task and over the session (``evaluation`` does the math, ``formats`` reads the
+task and over the session (``evaluation`` does the math, ``agrumi.io`` reads the
 files, ``plots`` draws the figures).
 
 The reference is motion capture or the simulator's ground truth; the
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import formats
+from . import io
 from .errors import InputError
 from .evaluation import (
     ape,
@@ -44,7 +44,7 @@ class Trajectory:
 
 
 def read(path: str | Path, fmt: str = "tum", body: str | None = None) -> Trajectory:
-    return Trajectory.from_quat(*formats.read_trajectory(path, fmt, body))
+    return Trajectory.from_quat(*io.read_trajectory(path, fmt, body))
 
 
 def hand_eye(traj: Trajectory, T_body_cam: np.ndarray | None) -> Trajectory:
@@ -121,7 +121,7 @@ def run_ape(ref_path: str | Path, est_path: str | Path, *, ref_format: str = "tu
            "offset_s": offset, "matched": int(len(res["t"])), "reference_poses": int(len(ref.t)), "estimate_poses": int(len(est.t)),
            "scale": res["alignment"]["scale"], **summary(res)}
     if json_path is not None:
-        formats.write_json(json_path, out)
+        io.write_json(json_path, out)
     progress("ape", 2, 2)
     return out
 
@@ -171,7 +171,7 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
     seg_path = session.output / "segments.json"
     if not seg_path.is_file():
         raise InputError(f"{seg_path}: no task samples (run 'agrumi segment {session.root}' first)")
-    tasks = [t for t in formats.read_json(seg_path)["tasks"]]
+    tasks = [t for t in io.read_json(seg_path)["tasks"]]
     if gt is None:
         gcfg = session.config.groundtruth
         if gcfg is None or not gcfg.trajectory:
@@ -217,7 +217,7 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
     figs.mkdir(exist_ok=True)
     paths = [session.output / "evaluation.json", figs / "trajectories.png", figs / "errors.png"]
     he = None if T_body_cam is None else {"T_body_cam": T_body_cam, "estimated": estimated_hand_eye}
-    formats.write_json(paths[0], {"reference": str(gt), "hand_eye": he, "tasks": result.tasks, "methods": result.methods})
+    io.write_json(paths[0], {"reference": str(gt), "hand_eye": he, "tasks": result.tasks, "methods": result.methods})
     plot_task_trajectories(paths[1], ref, result.series, tasks)
     plot_errors_over_time(paths[2], result.series, tasks)
     result.outputs = paths

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import formats
+from . import io
 from .config import Session, load_session
 from .errors import InputError
 from .progress import ProgressFn, no_progress
@@ -132,13 +132,13 @@ def _need(session: Session, name: str, stage: str) -> Path:
 
 def session_episodes(session: Session, options: ExportOptions) -> tuple[list[Episode], SessionUsage]:
     """The session's tasks that make episodes, and the usage report."""
-    seg = formats.read_json(_need(session, "segments.json", "segment"))
+    seg = io.read_json(_need(session, "segments.json", "segment"))
     tasks = seg.get("tasks", [])
     fps = float(seg["fps"])
-    t_tum, xyz, q = formats.read_tum(_need(session, "tcp_trajectory.tum", "track"))
-    quality = formats.read_csv(_need(session, "trajectory_quality.csv", "track"), ["t", "pos_std_m", "since_update_s"])
-    lost = formats.read_umi_camera_trajectory(_need(session, "camera_trajectory.csv", "track"))["is_lost"]
-    signals = formats.read_csv(_need(session, "signals.csv", "segment"), ["frame", "width_m"])
+    t_tum, xyz, q = io.read_tum(_need(session, "tcp_trajectory.tum", "track"))
+    quality = io.read_csv(_need(session, "trajectory_quality.csv", "track"), ["t", "pos_std_m", "since_update_s"])
+    lost = io.read_umi_camera_trajectory(_need(session, "camera_trajectory.csv", "track"))["is_lost"]
+    signals = io.read_csv(_need(session, "signals.csv", "segment"), ["frame", "width_m"])
     n = len(signals["frame"])
     if not (len(t_tum) == len(quality["t"]) == len(lost) == n):
         raise InputError(f"{session.output}: tcp_trajectory.tum has {len(t_tum)} rows, trajectory_quality.csv "
@@ -188,7 +188,7 @@ VERDICTS = ("ok", "suspect", "bad")
 def _task_verdicts(session: Session) -> dict[int, dict]:
     """{task index: its entry in output/verdicts.json} (``agrumi track``)."""
     path = _need(session, "verdicts.json", "track")
-    return {int(v["index"]): v for v in formats.read_json(path).get("tasks", []) if v.get("index") is not None}
+    return {int(v["index"]): v for v in io.read_json(path).get("tasks", []) if v.get("index") is not None}
 
 
 def _longest_gap(since: np.ndarray, fps: float) -> float:
@@ -292,7 +292,7 @@ def episode_frames(episodes: list[Episode], options: ExportOptions, progress: Pr
         by_session.setdefault(ep.session.root, []).append(ep)
     for eps in by_session.values():
         s = eps[0].session
-        det = formats.read_tag_detection_pkl(_need(s, "tag_detection.pkl", "segment"))
+        det = io.read_tag_detection_pkl(_need(s, "tag_detection.pkl", "segment"))
         polys = [np.asarray(p, float) for p in s.config.onboard.mask_polygons]
         # (frame, buffer index) for each wanted frame; tasks do not overlap
         want = {}
@@ -348,7 +348,7 @@ def write_umi_plan(session: Session, episodes: list[Episode]) -> Path:
                                    "demo_start_pose": pose[0].copy(), "demo_end_pose": pose[-1].copy()}],
                      "cameras": [{"video_path": "demo_agrumi/raw_video.mp4", "video_start_end": (e.start, e.stop)}]})
     path = root / "dataset_plan.pkl"
-    formats.write_umi_dataset_plan(path, plan)
+    io.write_umi_dataset_plan(path, plan)
     return path
 
 
@@ -380,7 +380,7 @@ def run_export(session_paths: list[str | Path], out: str | Path, fmt: str = "umi
     sessions = [load_session(p) for p in session_paths]
     _check_output(out, sessions, fmt)
     if fmt == "lerobot":
-        formats.check_lerobot_target(out)
+        io.check_lerobot_target(out)
     episodes, usage = [], []
     for s in sessions:
         e, u = session_episodes(s, options)
@@ -401,7 +401,7 @@ def run_export(session_paths: list[str | Path], out: str | Path, fmt: str = "umi
             mine = [e for e in episodes if e.session is s]
             if mine:
                 res.plans.append(write_umi_plan(s, mine))
-        w = formats.UmiReplayBufferWriter(out, [e.length for e in episodes], umi_lowdim(episodes),
+        w = io.UmiReplayBufferWriter(out, [e.length for e in episodes], umi_lowdim(episodes),
                                           (options.out_res[1], options.out_res[0], 3), options.compression_level)
         try:
             for i, img in episode_frames(episodes, options, progress):
@@ -411,7 +411,7 @@ def run_export(session_paths: list[str | Path], out: str | Path, fmt: str = "umi
             raise
         w.close()
     else:
-        formats.write_lerobot(out, episodes, episode_frames(episodes, options, progress), options)
+        io.write_lerobot(out, episodes, episode_frames(episodes, options, progress), options)
     res.seconds_images = time.perf_counter() - t0
     progress("export", total, total)
     return res

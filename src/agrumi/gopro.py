@@ -189,7 +189,7 @@ def run_imu(video: str | Path, out_json: str | Path | None = None, out_csv: str 
     assume), "gpmf" GoPro's parser's."""
     if axes not in ("umi", "gpmf"):
         raise FormatError(f"--axes: '{axes}' is not one of umi, gpmf")
-    from . import formats
+    from . import io
 
     video = Path(video)
     for p in (out_json, out_csv):
@@ -201,11 +201,11 @@ def run_imu(video: str | Path, out_json: str | Path | None = None, out_csv: str 
     start = g.start_time or _dt.datetime(1970, 1, 1, tzinfo=_dt.timezone.utc)
     data = g.umi_axes() if axes == "umi" else g.imu
     if out_json is not None:
-        formats.write_imu_json(out_json, data, g.fps, start, device=g.camera)
+        io.write_imu_json(out_json, data, g.fps, start, device=g.camera)
     if out_csv is not None:
         gy, ac = data.gyro, data.accel
         acc = np.stack([np.interp(gy.t_s, ac.t_s, ac.values[:, j]) for j in range(3)], axis=1)
-        formats.write_csv(out_csv, formats.IMU_CSV_COLUMNS, np.column_stack([gy.t_s, gy.values, acc]))
+        io.write_csv(out_csv, io.IMU_CSV_COLUMNS, np.column_stack([gy.t_s, gy.values, acc]))
     progress("imu", 2, 2)
     return g
 

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import formats
+from . import io
 from .clocksync import relative_clock_offset
 from .config import Session, load_session
 from .detection import MarkerJob, detect_markers
@@ -249,13 +249,13 @@ def run_localize(session_path: str | Path, progress: ProgressFn = no_progress, r
     path = Path(rig_path) if rig_path else session.output / "rig.json"
     if not path.is_file():
         raise InputError(f"{path}: no rig calibration (run 'agrumi calibrate-rig {session.root}' first)")
-    rig = {n: T for n, (T, _) in formats.read_rig_json(path).items()}
+    rig = {n: T for n, (T, _) in io.read_rig_json(path).items()}
     missing = sorted(set(session.config.external_cameras) - set(rig))
     if missing:
         raise InputError(f"{path}: cameras: no pose for {', '.join(missing)} (run 'agrumi calibrate-rig' again)")
     result = localize_frames(session, rig, progress, detections=detections)
     out = session.output / "marker_poses.csv"
-    formats.write_marker_poses(out, result.rows)
+    io.write_marker_poses(out, result.rows)
     result.outputs.append(out)
     return result
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from .config import load_session
 from .errors import InputError
-from .formats import read_json
+from .io import read_json
 from .progress import ProgressFn, no_progress
 from .sim.session import SimulationResult, simulate
 
@@ -109,7 +109,7 @@ def track_errors(session, tr) -> tuple[float, float, float, float]:
     import numpy as np
 
     from .evaluation import trajectory_errors
-    from .formats import read_tum
+    from .io import read_tum
 
     t, xyz, q = read_tum(session.path(session.config.groundtruth.trajectory))
     ep, er, _, _ = trajectory_errors(tr.t, tr.T_world_cam, t, xyz, q)
@@ -120,7 +120,7 @@ def _trajectory_errors(session, rig: dict, loc) -> tuple[str, str]:
     import numpy as np
 
     from .evaluation import rig_errors, trajectory_errors
-    from .formats import read_rig_json, read_tum
+    from .io import read_rig_json, read_tum
 
     truth = read_rig_json(session.path(session.config.groundtruth.rig))
     errs = rig_errors(rig, {n: T for n, (T, _) in truth.items()})

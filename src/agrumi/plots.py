@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .formats import atomic_path  # noqa: E402
+from .io import atomic_path  # noqa: E402
 
 
 def plot_segments(path: Path, t: np.ndarray, width_m: np.ndarray, dist_m: np.ndarray, tasks, thresholds: dict) -> None:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, formats
+from . import __version__, io
 from .config import DEFAULT_TASK, ImuNoise, format_errors
 from .errors import AgrumiError, ConfigError, InputError
 from .progress import ProgressFn, no_progress
@@ -35,7 +35,7 @@ UMI_STORAGE_IDS = range(12, 20)
 def read_umi_aruco_config(path: str | Path) -> tuple[str, dict[int, float], float]:
     """(dictionary name, {id: size m}, default size m) of UMI's aruco_config.yaml."""
     path = Path(path)
-    d = formats.read_yaml(path)
+    d = io.read_yaml(path)
     try:
         name = d["aruco_dict"]["predefined"]
         sizes = d["marker_size_map"]
@@ -112,11 +112,11 @@ def run_init(session_dir: str | Path, onboard: str | Path, externals: dict[str, 
     progress("init", 1, 3)
     if intrinsics is not None:
         intr_rel = "calibration/" + Path(intrinsics).name
-        formats.read_openicc_intrinsics(intrinsics)  # a bad file stops here
-        formats.write_text(root / intr_rel, Path(intrinsics).read_text())
+        io.read_openicc_intrinsics(intrinsics)  # a bad file stops here
+        io.write_text(root / intr_rel, Path(intrinsics).read_text())
     else:
         intr_rel = "calibration/gopro_intrinsics_2_7k.json"
-        formats.write_openicc_intrinsics(root / intr_rel, UMI_GOPRO_2_7K, 59.94005994005994)
+        io.write_openicc_intrinsics(root / intr_rel, UMI_GOPRO_2_7K, 59.94005994005994)
     um = UmiMarkers.read(aruco_config)
     mount = f"{PLACEHOLDER}: the tag's pose in this camera's frame, from the mount (docs/real-data.md)"
     cfg = {
@@ -151,7 +151,7 @@ def run_init(session_dir: str | Path, onboard: str | Path, externals: dict[str, 
     header = (f"# agrumi session, written by agrumi {__version__} init. Fields: docs/session-format.md\n"
               f"# Values starting with {PLACEHOLDER} must be filled in; 'agrumi check {root}' lists them.\n"
               "# thresholds: the paper's, for apples: check them for your fruit and gripper.\n")
-    formats.write_yaml(root / "session.yaml", cfg, header)
+    io.write_yaml(root / "session.yaml", cfg, header)
     progress("init", 3, 3)
     return root / "session.yaml"
 
@@ -188,7 +188,7 @@ def run_check(session_path: str | Path, progress: ProgressFn = no_progress) -> C
         rep.problems.append(f"{file}: no session.yaml (run 'agrumi init' to make one)")
         return rep
     root = file.parent
-    data = formats.read_yaml(file)
+    data = io.read_yaml(file)
     rep.problems += format_errors(str(file), data, root, SessionConfig)
     progress("check", 1, 4)
     # the videos and the IMU, whatever else is wrong
@@ -212,7 +212,7 @@ def run_check(session_path: str | Path, progress: ProgressFn = no_progress) -> C
     imu = onboard.get("imu") or {}
     if isinstance(imu.get("path"), str) and (root / imu["path"]).is_file():
         try:
-            d = formats.read_imu_json(root / imu["path"])
+            d = io.read_imu_json(root / imu["path"])
             for name, s in (("accelerometer", d.accel), ("gyroscope", d.gyro)):
                 rep.info.append(f"onboard.imu: {name}: {len(s.t_s)} samples, {s.rate_hz:.1f} Hz, {s.t_s[0]:.3f} to {s.t_s[-1]:.3f} s")
                 if not 50 <= s.rate_hz <= 2000:
@@ -232,7 +232,7 @@ def run_check(session_path: str | Path, progress: ProgressFn = no_progress) -> C
         wh = sizes.get("onboard.video")
         if wh:
             cam = s.onboard_camera(*wh)
-            src = formats.read_openicc_intrinsics(s.path(c.onboard.intrinsics))
+            src = io.read_openicc_intrinsics(s.path(c.onboard.intrinsics))
             rep.info.append(f"onboard.intrinsics: {src.width}x{src.height} scaled to {wh[0]}x{wh[1]} as UMI scales it "
                             f"(focal {src.fx:.1f} -> {cam.fx:.1f} px)")
             if not (0 < cam.cx < wh[0] and 0 < cam.cy < wh[1]):
@@ -279,7 +279,7 @@ def run_init_from_umi(session_dir: str | Path, umi_dir: str | Path, progress: Pr
         progress("init", k, len(demos))
         root = out / demo.name
         (root / "calibration").mkdir(parents=True)
-        formats.write_openicc_intrinsics(root / "calibration/gopro_intrinsics_2_7k.json", UMI_GOPRO_2_7K, 59.94005994005994)
+        io.write_openicc_intrinsics(root / "calibration/gopro_intrinsics_2_7k.json", UMI_GOPRO_2_7K, 59.94005994005994)
         imu_json = demo / "imu_data.json"
         if not imu_json.is_file():
             from .gopro import run_imu
@@ -303,7 +303,7 @@ def run_init_from_umi(session_dir: str | Path, umi_dir: str | Path, progress: Pr
         header = (f"# agrumi session, written by agrumi {__version__} init --from-umi {umi} ({demo.name}).\n"
                   "# The storage marker: one of UMI's table markers (ids 12-19); set the one by your storage box.\n"
                   f"# UMI's ORB-SLAM3 trajectory for 'agrumi evaluate --orbslam': {demo / 'camera_trajectory.csv'}\n")
-        formats.write_yaml(root / "session.yaml", cfg, header)
+        io.write_yaml(root / "session.yaml", cfg, header)
         written.append(root / "session.yaml")
     progress("init", len(demos), len(demos))
     return written

@@ -28,7 +28,7 @@ import numpy as np
 from scipy.optimize import least_squares, minimize
 from scipy.spatial.transform import Rotation
 
-from . import formats
+from . import io
 from .config import Session, load_session
 from .errors import InputError
 from .geometry import invert, rotation_angle_deg, transform_from_rt
@@ -656,7 +656,7 @@ def run_calibrate_rig(session_path: str | Path, refine: bool = False, n_frames: 
     result = RigResult(rig, residuals, obs, rejected, summary, body_detections, method=method, covariances=covariances,
                        uncertainty=uncertainty, selection=selection, warnings=warnings)
     path = session.output / "rig.json"
-    formats.write_rig_json(path, {n: (rig[n], None, residuals[n]) for n in cfg.external_cameras},
+    io.write_rig_json(path, {n: (rig[n], None, residuals[n]) for n in cfg.external_cameras},
                            covariances={n: covariances.get(n) for n in cfg.external_cameras},
                            method="nelder-mead + bundle adjustment" if method == METHOD_BA else "nelder-mead",
                            refine=summary, selection=selection, uncertainty=uncertainty)

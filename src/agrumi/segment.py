@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import formats
+from . import io
 from .camera import canonical_to_pixels
 from .config import Session, load_session
 from .flow import gripper_box
@@ -188,7 +188,7 @@ def _write_outputs(out: Path, session: Session, d: Detections, raw, width, dist,
     from . import __version__
 
     paths = [out / "segments.json", out / "signals.csv", out / "tag_detection.pkl", out / "segments.png", out / "onboard_rotation.csv"]
-    formats.write_json(paths[0], {
+    io.write_json(paths[0], {
         "agrumi_version": __version__,
         "video": session.config.onboard.video,
         "fps": d.fps,
@@ -198,12 +198,12 @@ def _write_outputs(out: Path, session: Session, d: Detections, raw, width, dist,
         "detection_rates": result.detection_rates,
     })
     rows = np.column_stack([np.arange(len(d.times)), d.times, raw, width, dist, found["left_finger"], found["right_finger"], found["storage"]])
-    formats.write_csv(paths[1], ["frame", "t", "width_raw_m", "width_m", "storage_distance_m", "left_finger", "right_finger", "storage"], rows)
-    formats.write_tag_detection_pkl(paths[2], [{"frame_idx": i, "time": t, "tag_dict": td} for i, (t, td) in enumerate(zip(d.times, d.tag_dicts))])
+    io.write_csv(paths[1], ["frame", "t", "width_raw_m", "width_m", "storage_distance_m", "left_finger", "right_finger", "storage"], rows)
+    io.write_tag_detection_pkl(paths[2], [{"frame_idx": i, "time": t, "tag_dict": td} for i, (t, td) in enumerate(zip(d.times, d.tag_dicts))])
     from .plots import plot_segments
 
     plot_segments(paths[3], d.times, width, dist, result.tasks, result.thresholds)
-    formats.write_csv(paths[4], list(ONBOARD_ROTATION_COLUMNS), np.column_stack([np.arange(len(d.times)), d.times, d.rotations]))
+    io.write_csv(paths[4], list(ONBOARD_ROTATION_COLUMNS), np.column_stack([np.arange(len(d.times)), d.times, d.rotations]))
     return paths
 
 

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import formats
+from . import io
 from .config import ImuNoise, Session, load_session
 from .errors import InputError
 from .clocksync import (
@@ -217,20 +217,20 @@ def load_track_inputs(session_path: str | Path, max_imu_gap_s: float = 0.1) -> T
     if not mp_path.is_file():
         raise InputError(f"{mp_path}: no marker poses (run 'agrumi localize {session.root}' first)")
     imu_cfg = session.config.onboard.imu
-    marker_poses = formats.read_marker_poses(mp_path)
+    marker_poses = io.read_marker_poses(mp_path)
     with VideoReader(session.path(session.config.onboard.video)) as r:
         frame_times = np.arange(len(r.index().pts)) / r.fps  # packets only, nothing decoded
     nz = imu_cfg.noise
     rig_path = session.output / "rig.json"
-    rig_cov = formats.read_rig_covariances(rig_path) if rig_path.is_file() else {}
-    cameras = {c: with_rig_uncertainty(camera_poses(marker_poses, c), rig_cov.get(c), formats.read_rig_json(rig_path)[c][0]
+    rig_cov = io.read_rig_covariances(rig_path) if rig_path.is_file() else {}
+    cameras = {c: with_rig_uncertainty(camera_poses(marker_poses, c), rig_cov.get(c), io.read_rig_json(rig_path)[c][0]
                                        if rig_cov.get(c) is not None else None) for c in sorted(marker_poses)}
     return TrackInputs(session, load_imu(session, max_imu_gap_s), cameras,
                        imu_cfg.T_imu_cam.as_matrix(),
                        NoiseModel(nz.gyro_noise_density, nz.accel_noise_density, nz.gyro_random_walk, nz.accel_random_walk),
                        frame_times, video_rotation(session, len(frame_times)),
                        {c: ambiguous_poses(marker_poses, c) for c in sorted(marker_poses)},
-                       {c: formats.position_std_m(v) for c, v in rig_cov.items() if v is not None})
+                       {c: io.position_std_m(v) for c, v in rig_cov.items() if v is not None})
 
 
 def video_rotation(session: Session, n_frames: int) -> np.ndarray | None:
@@ -239,7 +239,7 @@ def video_rotation(session: Session, n_frames: int) -> np.ndarray | None:
     path = session.output / "onboard_rotation.csv"
     if not path.is_file():
         return None
-    d = formats.read_csv(path, ["frame", "rx", "ry", "rz"])
+    d = io.read_csv(path, ["frame", "rx", "ry", "rz"])
     if len(d["frame"]) != n_frames:
         return None
     return np.stack([d["rx"], d["ry"], d["rz"]], axis=1)
@@ -254,7 +254,7 @@ def storage_views(session: Session) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         return None
     sid = session.config.storage_marker.id
     t, R, x = [], [], []
-    for f in formats.read_tag_detection_pkl(path):
+    for f in io.read_tag_detection_pkl(path):
         tag = f["tag_dict"].get(sid)
         if tag is not None:
             t.append(float(f["time"]))
@@ -484,14 +484,14 @@ def write_refined_rig(session: Session, corrections: dict[str, dict]) -> Path:
     path = session.output / "rig.json"
     if not path.is_file():
         raise InputError(f"{path}: not found (run 'agrumi calibrate-rig {session.root}' first)")
-    rig = formats.read_rig_json(path)
+    rig = io.read_rig_json(path)
     cams = {}
     for cam, (T, off) in rig.items():
         c = corrections.get(cam)
         res = {} if c is None else {k: v for k, v in c.items() if k != "T_correction"}
         cams[cam] = (T if c is None else c["T_correction"] @ T, off, res)
     out = session.output / "rig_refined.json"
-    formats.write_rig_json(out, cams, method="agrumi track --refine-rig: each camera but the first against the "
+    io.write_rig_json(out, cams, method="agrumi track --refine-rig: each camera but the first against the "
                                            "IMU and the other cameras' fused trajectory")
     return out
 
@@ -505,19 +505,19 @@ def write_track_outputs(session: Session, res: TrackResult) -> list[Path]:
     header = f"agrumi track --method {res.method}: on-board camera in the world frame, session clock"
     paths = [out / "trajectory.tum", out / "tcp_trajectory.tum", out / "camera_trajectory.csv",
              out / "trajectory_quality.csv", out / "time_offsets.json"]
-    formats.write_tum(paths[0], res.t, p, q, header)
-    formats.write_tum(paths[1], res.t, p + np.einsum("nij,j->ni", R, tcp), q,
+    io.write_tum(paths[0], res.t, p, q, header)
+    io.write_tum(paths[1], res.t, p + np.einsum("nij,j->ni", R, tcp), q,
                       header.replace("on-board camera", "TCP (camera frame moved by gripper.tcp_offset_m)"))
-    formats.write_umi_camera_trajectory(paths[2], res.t, p, q, res.lost)
-    formats.write_csv(paths[3], ["t", "pos_std_m", "rot_std_deg", "since_update_s"],
+    io.write_umi_camera_trajectory(paths[2], res.t, p, q, res.lost)
+    io.write_csv(paths[3], ["t", "pos_std_m", "rot_std_deg", "since_update_s"],
                       np.column_stack([res.t, res.pos_std, res.rot_std_deg, res.since_update]))
     gravity = {} if res.gravity is None else {"gravity_world_m_s2": res.gravity.tolist(),
                                               "gravity_std_m_s2": None if res.gravity_std is None else res.gravity_std.tolist(),
                                               "imu_bias": res.imu_bias}
-    formats.write_json(paths[4], {"method": res.method, **res.offsets, **gravity})
+    io.write_json(paths[4], {"method": res.method, **res.offsets, **gravity})
     if res.verdicts is not None:
         paths.append(out / "verdicts.json")
-        formats.write_json(paths[-1], res.verdicts)
+        io.write_json(paths[-1], res.verdicts)
     return paths
 
 
@@ -530,7 +530,7 @@ def task_verdicts(inputs: TrackInputs, res: TrackResult) -> dict:
 
     session = inputs.session
     seg = session.output / "segments.json"
-    tasks = formats.read_json(seg)["tasks"] if seg.is_file() else [
+    tasks = io.read_json(seg)["tasks"] if seg.is_file() else [
         {"index": None, "start_time": float(res.t[0]), "end_time": float(res.t[-1]), "complete": None}]
     p, R = res.T_world_cam[:, :3, 3], res.T_world_cam[:, :3, :3]
     roll = roll_rates(res.t, inputs.video_rotation, R) if inputs.video_rotation is not None else None
@@ -590,7 +590,7 @@ def noise_model(**given: float | None) -> NoiseModel:
 
 def read_imu_any(path: Path, max_gap_s: float) -> ImuSamples:
     """``imu_data.json`` (accelerometer resampled at the gyro's instants) or an IMU CSV."""
-    data = formats.read_imu_json(path) if path.suffix.lower() == ".json" else formats.read_imu_csv(path)
+    data = io.read_imu_json(path) if path.suffix.lower() == ".json" else io.read_imu_csv(path)
     g, a = data.gyro, data.accel
     for name, stream in (("GYRO", g), ("ACCL", a)):
         check_imu(stream.t_s, max_gap_s, f"{path}: {name}")
@@ -620,7 +620,7 @@ def run_fuse(imu_path: str | Path, poses_path: str | Path, out_path: str | Path,
     noise = noise or noise_model()
     progress("fuse", 0, 3)
     imu = read_imu_any(imu_path, max_imu_gap_s)
-    t, xyz, q, cov = formats.read_pose_file(poses_path)
+    t, xyz, q, cov = io.read_pose_file(poses_path)
     if np.any(np.diff(t) < 0):
         k = int(np.flatnonzero(np.diff(t) < 0)[0])
         raise InputError(f"{poses_path}: pose timestamps go backwards at pose {k + 1} (t = {t[k + 1]:.6f} s after {t[k]:.6f} s)")
@@ -653,11 +653,11 @@ def run_fuse(imu_path: str | Path, poses_path: str | Path, out_path: str | Path,
     res = FuseResult(method, tq, f, offset, std, len(imu.t), len(t))
     qo = Rotation.from_matrix(f.R).as_quat()
     qo[qo[:, 3] < 0] *= -1
-    formats.write_tum(out_path, tq, f.p, qo, f"agrumi fuse --method {method}: {poses_path.name} with {imu_path.name}; "
+    io.write_tum(out_path, tq, f.p, qo, f"agrumi fuse --method {method}: {poses_path.name} with {imu_path.name}; "
                       f"IMU time - pose time = {offset:.6f} s")
     res.outputs.append(out_path)
     if quality_path:
-        formats.write_csv(quality_path, ["t", "pos_std_m", "rot_std_deg", "since_update_s"],
+        io.write_csv(quality_path, ["t", "pos_std_m", "rot_std_deg", "since_update_s"],
                           np.column_stack([tq, f.pos_std, f.rot_std_deg, f.since_update]))
         res.outputs.append(Path(quality_path))
     progress("fuse", 3, 3)

@@ -11,7 +11,7 @@ import av
 import numpy as np
 
 from .errors import FormatError
-from .formats import atomic_path
+from .io import atomic_path
 
 
 def _rate(fps: float) -> Fraction:

@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import __version__, formats
+from .. import __version__, io
 from ..camera import UMI_GOPRO_2_7K
 from ..config import ImuNoise, Transform, validate_config
 from ..errors import InputError
@@ -277,10 +277,10 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
         jobs.append(VideoJob(f"{rig.name} video", r, n_ext[rig.name], root / f"external/{rig.name}.mp4", p.external_fps, 20, "ultrafast"))
     _render_videos(jobs, progress, workers)
     # -- sensor data and calibration ---------------------------------------------------
-    formats.write_imu_json(root / "onboard/imu_data.json", imu, p.onboard_fps, start_date)
-    formats.write_openicc_intrinsics(root / "calibration/gopro_intrinsics_2_7k.json", UMI_GOPRO_2_7K, 59.94005994005994)
+    io.write_imu_json(root / "onboard/imu_data.json", imu, p.onboard_fps, start_date)
+    io.write_openicc_intrinsics(root / "calibration/gopro_intrinsics_2_7k.json", UMI_GOPRO_2_7K, 59.94005994005994)
     for rig in scene.rigs:
-        formats.write_pinhole_intrinsics(root / f"calibration/{rig.name}_intrinsics.json", rig.camera)
+        io.write_pinhole_intrinsics(root / f"calibration/{rig.name}_intrinsics.json", rig.camera)
     # -- ground truth ------------------------------------------------------------------
     t_frames = np.arange(n_onboard) / p.onboard_fps
     pc, Rc = motion.camera_pose(t_frames)
@@ -290,22 +290,22 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
     from scipy.spatial.transform import Rotation
 
     q = Rotation.from_matrix(T_W_C[:, :3, :3]).as_quat()
-    formats.write_tum(root / "groundtruth/trajectory.tum", t_frames, T_W_C[:, :3, 3], q,
+    io.write_tum(root / "groundtruth/trajectory.tum", t_frames, T_W_C[:, :3, 3], q,
                       header="on-board camera pose in the world frame (tag under cam0), session clock\nt x y z qx qy qz qw")
-    formats.write_csv(root / "groundtruth/gripper_width.csv", ["t", "width_m"], np.column_stack([t_frames, motion.width(t_frames)]))
+    io.write_csv(root / "groundtruth/gripper_width.csv", ["t", "width_m"], np.column_stack([t_frames, motion.width(t_frames)]))
     events = ground_truth_events(motion, scene, p.onboard_fps)
-    formats.write_json(root / "groundtruth/events.json", {"fps": p.onboard_fps, "tasks": events,
+    io.write_json(root / "groundtruth/events.json", {"fps": p.onboard_fps, "tasks": events,
                                                           "blackouts_s": [list(b) for b in blackouts]})
-    formats.write_json(
+    io.write_json(
         root / "groundtruth/rig.json",
         {"cameras": {r.name: {"T_world_cam": T_W_S @ r.T_S_cam, "clock_offset": clock_offsets[r.name]} for r in scene.rigs}},
     )
-    formats.write_csv(
+    io.write_csv(
         root / "groundtruth/imu_biases.csv",
         ["t", "bgx", "bgy", "bgz", "bax", "bay", "baz"],
         np.column_stack([imu_truth.t_session, imu_truth.gyro_bias, imu_truth.accel_bias]),
     )
-    formats.write_json(
+    io.write_json(
         root / "groundtruth/imu.json",
         {
             "gravity_world_m_s2": T_W_S[:3, :3] @ np.array([0.0, 0.0, -GRAVITY_M_S2]),
@@ -369,5 +369,5 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
     }
     validate_config(cfg, root, "session.yaml")  # what we write must load
     header = f"# agrumi session, written by agrumi {__version__} simulate (preset {p.name}, seed {seed}).\n# Fields: docs/session-format.md\n"
-    formats.write_yaml(root / "session.yaml", cfg, header)
+    io.write_yaml(root / "session.yaml", cfg, header)
     return SimulationResult(root, motion.duration, len(events), n_onboard, n_ext)

@@ -1,0 +1,95 @@
+"""Camera calibrations: OpenImuCameraCalibrator's fisheye JSON (UMI's
+``gopro_intrinsics_2_7k.json``) and agrumi's pinhole YAML.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+from ..camera import FisheyeCamera, PinholeCamera
+from ..errors import FormatError
+from .files import _field, read_json, write_json
+
+
+# -- intrinsics ---------------------------------------------------------------------
+def read_openicc_intrinsics(path: str | Path) -> FisheyeCamera:
+    """OpenImuCameraCalibrator's camera JSON (``intrinsic_type: FISHEYE``), read as UMI
+    does: Kannala-Brandt with 4 coefficients, fx = fy = focal_length."""
+    path = Path(path)
+    data = read_json(path)
+    kind = _field(path, data, "intrinsic_type", str)
+    if kind != "FISHEYE":
+        raise FormatError(f"{path}: field 'intrinsic_type' must be 'FISHEYE' (Kannala-Brandt), got {kind!r}")
+    intr = _field(path, data, "intrinsics", dict)
+    f = _field(path, intr, "focal_length")
+    return FisheyeCamera(
+        width=int(_field(path, data, "image_width")),
+        height=int(_field(path, data, "image_height")),
+        fx=float(f),
+        fy=float(f),
+        cx=float(_field(path, intr, "principal_pt_x")),
+        cy=float(_field(path, intr, "principal_pt_y")),
+        k=tuple(float(_field(path, intr, f"radial_distortion_{i}")) for i in range(1, 5)),
+    )
+
+
+def write_openicc_intrinsics(path: str | Path, cam: FisheyeCamera, fps: float) -> None:
+    write_json(
+        path,
+        {
+            "final_reproj_error": 0.0,
+            "fps": fps,
+            "image_height": cam.height,
+            "image_width": cam.width,
+            "intrinsic_type": "FISHEYE",
+            "intrinsics": {
+                "aspect_ratio": cam.fy / cam.fx,
+                "focal_length": cam.fx,
+                "principal_pt_x": cam.cx,
+                "principal_pt_y": cam.cy,
+                **{f"radial_distortion_{i + 1}": cam.k[i] for i in range(4)},
+                "skew": 0.0,
+            },
+            "nr_calib_images": 0,
+            "stabelized": False,
+        },
+    )
+
+
+def read_pinhole_intrinsics(path: str | Path) -> PinholeCamera:
+    """agrumi's pinhole JSON: ``model: pinhole-opencv``, image size, fx fy cx cy and
+    ``distortion`` [k1, k2, p1, p2, k3] (docs/session-format.md)."""
+    path = Path(path)
+    data = read_json(path)
+    model = _field(path, data, "model", str)
+    if model != "pinhole-opencv":
+        raise FormatError(f"{path}: field 'model' must be 'pinhole-opencv', got {model!r}")
+    dist = _field(path, data, "distortion", list)
+    if len(dist) != 5 or not all(isinstance(d, (int, float)) for d in dist):
+        raise FormatError(f"{path}: field 'distortion' must be 5 numbers [k1, k2, p1, p2, k3], got {dist!r}")
+    return PinholeCamera(
+        width=int(_field(path, data, "image_width")),
+        height=int(_field(path, data, "image_height")),
+        fx=float(_field(path, data, "fx")),
+        fy=float(_field(path, data, "fy")),
+        cx=float(_field(path, data, "cx")),
+        cy=float(_field(path, data, "cy")),
+        dist=tuple(float(d) for d in dist),
+    )
+
+
+def write_pinhole_intrinsics(path: str | Path, cam: PinholeCamera) -> None:
+    write_json(
+        path,
+        {
+            "model": "pinhole-opencv",
+            "image_width": cam.width,
+            "image_height": cam.height,
+            "fx": cam.fx,
+            "fy": cam.fy,
+            "cx": cam.cx,
+            "cy": cam.cy,
+            "distortion": list(cam.dist),
+        },
+    )
