@@ -41,7 +41,7 @@ def test_bad_input_is_one_line_and_exit_1(tmp_path):
     """Bad arguments: one line on stderr naming what was wrong, no traceback."""
     for args, words in [
         (["simulate", str(tmp_path / "x"), "--preset", "bogus"], "unknown preset 'bogus'"),
-        (["simulate", str(tmp_path / "x"), "--cameras", "9"], "--cameras must be 2 to 4"),
+        (["simulate", str(tmp_path / "x"), "--cameras", "9"], "Invalid value for '--cameras'"),
     ]:
         p = subprocess.run([sys.executable, "-m", "agrumi", *args], capture_output=True, text=True)
         assert p.returncode == 1

@@ -123,3 +123,43 @@ def test_no_session_yaml(tmp_path):
     """A folder without session.yaml says so and how to make one."""
     with pytest.raises(ConfigError, match="no session.yaml found"):
         load_session(tmp_path)
+
+
+PH = "PLACEHOLDER: fill me in"
+
+
+def test_a_stage_loads_past_placeholders_it_does_not_read(tmp_path):
+    """load_session(needs="onboard") (segment) takes a session whose cameras, body
+    marker and TCP are placeholders: they are named in Session.placeholders and
+    stood in for; the full load still stops at the first with its one line."""
+    make_session(tmp_path, **{"external_cameras.cam0.intrinsics": PH, "external_cameras.cam1.tag.size_m": PH,
+                              "external_cameras.cam1.tag.T_tag_cam": PH, "gripper.body_markers.0.T_cam_marker": PH,
+                              "gripper.tcp_offset_m": PH})
+    s = load_session(tmp_path, needs="onboard")
+    assert s.placeholders == ("gripper.body_markers.0.T_cam_marker", "gripper.tcp_offset_m", "external_cameras.cam0.intrinsics",
+                              "external_cameras.cam1.tag.size_m", "external_cameras.cam1.tag.T_tag_cam")
+    assert s.config.storage_marker.size_m == 0.16 and s.config.gripper.tcp_offset_m == pytest.approx((0.0, 0.086, 0.21965))
+    msg = error_of(tmp_path)
+    assert "gripper.body_markers.0.T_cam_marker: still a placeholder: fill me in (and 4 more problems)" in msg, msg
+    assert load_session(tmp_path, needs="markers").placeholders == s.placeholders
+
+
+@pytest.mark.parametrize(
+    "override, field, words",
+    [
+        # a placeholder in what the stage reads
+        ({"storage_marker.size_m": PH}, "storage_marker.size_m", "still a placeholder"),
+        ({"onboard.video": PH}, "onboard.video", "still a placeholder"),
+        # the TCP is read when the storage distance is measured from it
+        ({"gripper.tcp_offset_m": PH, "segmentation": {"distance_from": "tcp"}}, "gripper.tcp_offset_m", "still a placeholder"),
+        # a real mistake, even where the stage does not read
+        ({"external_cameras.cam1.tag.T_tag_cam": {"translation": [0, 0, 0], "rotation_xyzw": [0, 0, 0.5, 0.5]},
+          "external_cameras.cam0.intrinsics": PH}, "external_cameras.cam1.tag.T_tag_cam", "unit quaternion"),
+        ({"storage_marker.id": 2, "gripper.tcp_offset_m": PH}, "(top level)", "ArUco id 2 is used twice"),
+    ],
+)
+def test_a_stage_still_stops_at_what_it_needs_and_at_real_mistakes(tmp_path, override, field, words):
+    make_session(tmp_path, **override)
+    with pytest.raises(ConfigError) as e:
+        load_session(tmp_path, needs="onboard")
+    assert f": {field}:" in str(e.value) and words in str(e.value) and "\n" not in str(e.value), str(e.value)

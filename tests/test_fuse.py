@@ -153,4 +153,4 @@ def test_fuse_bad_inputs(user_files, tmp_path):
     assert r.exit_code == 1 and "--imu-extrinsic: the quaternion qx,qy,qz,qw has norm 2" in r.output
     r = CliRunner().invoke(app, ["fuse", "--imu", str(d / "imu.csv"), "--poses", str(d / "poses.csv"), "-o", str(tmp_path / "o.tum"),
                                  "--gyro-noise", "-1", "--quiet"])
-    assert r.exit_code == 1 and "gyro_noise_density" in r.output
+    assert r.exit_code == 1 and "'--gyro-noise': -1 is not above 0" in r.output

@@ -109,6 +109,9 @@ def test_calibrate_camera_on_a_simulated_charuco_video(tmp_path):
     # tangential terms: a few pixels, not a fraction of one
     assert abs(cam.cx - true.cx) < 3 and abs(cam.cy - true.cy) < 3, cam
     assert abs(cam.dist[0] - true.dist[0]) < 0.005 and abs(cam.dist[1] - true.dist[1]) < 0.01, cam.dist
+    # the report counts what the progress bar counts (it said "24 views (24 frames read)" under a bar at 120/120)
+    r = CliRunner().invoke(app, ["calibrate-camera", str(tmp_path / "board.mp4"), "-o", str(tmp_path / "cam3.json"), "--step", "3"])
+    assert r.exit_code == 0 and "views (of 20 frames searched, 1 in 3 of the 60 decoded)" in r.output, r.output
     bad = CliRunner().invoke(app, ["calibrate-camera", str(tmp_path / "board.mp4"), "-o", str(tmp_path / "x.json"),
                                    "--dictionary", "DICT_4X4_50", "--quiet"])
     assert bad.exit_code == 1 and "ChArUco board: seen in only 0 frames" in bad.output and not (tmp_path / "x.json").exists()
@@ -159,3 +162,127 @@ def test_init_from_umi_then_segment_and_evaluate(quick_session, tmp_path):
         run_init_from_umi(tmp_path / "mine", umi)
     with pytest.raises(AgrumiError, match="no demos/demo_"):
         run_init_from_umi(tmp_path / "other", tmp_path)
+
+
+def _init(shared_data, session, *extra):
+    """agrumi init on the GoPro MAX clip (848x480, 16:9) with UMI's files; the
+    external videos only need to exist for init, so two real clips stand in."""
+    gopro = shared_data / "gopro"
+    r = CliRunner().invoke(app, ["init", str(session), "--onboard", str(gopro / "max-heromode.mp4"),
+                                 "--external", f"cam0={gopro / 'karma.mp4'}", "--external", f"cam1={gopro / 'karma.mp4'}",
+                                 "--aruco-config", str(shared_data / "umi/aruco_config.yaml"),
+                                 "--intrinsics", str(shared_data / "umi/gopro_intrinsics_2_7k.json"), "--quiet", *extra])
+    assert r.exit_code == 0, r.output
+    return session
+
+
+@pytest.fixture(scope="module")
+def fresh_session(shared_data, tmp_path_factory):
+    return _init(shared_data, tmp_path_factory.mktemp("fresh") / "mine")
+
+
+def test_a_fresh_session_segments_and_prints_its_markers(fresh_session, tmp_path):
+    """Straight after init, with every placeholder still there: segment reads
+    the session (and stops only because this clip shows no finger marker),
+    markers prints the fingers, cube and storage on two A4 pages and names the
+    two tags it left out; calibrate-rig, which reads the cameras, still stops at
+    the first placeholder in one line."""
+    r = CliRunner().invoke(app, ["segment", str(fresh_session), "--quiet"])
+    assert r.exit_code == 1 and "PLACEHOLDER" not in r.output and "placeholder" not in r.output, r.output
+    assert "max-heromode.mp4: no finger marker (ids 0 and 1, DICT_4X4_50) found in any of the 315 frames checked" in r.output, r.output
+    r = CliRunner().invoke(app, ["markers", "--pdf", str(tmp_path / "m.pdf"), "--session", str(fresh_session)])
+    assert r.exit_code == 0 and "Wrote" in r.output and "2 pages" in r.output, r.output
+    import re
+
+    pages = re.findall(rb"/MediaBox \[ 0 0 ([\d.]+) ([\d.]+) \]", (tmp_path / "m.pdf").read_bytes())
+    assert [(round(float(w) / 72 * 25.4), round(float(h) / 72 * 25.4)) for w, h in pages] == [(210, 297)] * 2
+    from agrumi.pipeline import printable_markers
+
+    notes = []
+    labels = [lbl for _, _, lbl in printable_markers(fresh_session, notes)]
+    assert [lbl.split(",")[0] for lbl in labels] == [f"DICT_4X4_50 id {i}" for i in (0, 1, 2, 3, 4, 5, 12)]
+    assert notes == [f"Not printed: the tag under {c} (external_cameras.{c}.tag): its id or size is still a placeholder in session.yaml"
+                     for c in ("cam0", "cam1")]
+    r = CliRunner().invoke(app, ["calibrate-rig", str(fresh_session), "--quiet"])
+    assert r.exit_code == 1 and "gripper.body_markers.0.T_cam_marker: still a placeholder" in r.output, r.output
+    assert "(and 10 more problems)" in r.output and len(r.output.strip().splitlines()) == 1, r.output
+
+
+def test_check_warns_when_a_calibration_changes_aspect_ratio(fresh_session):
+    """UMI's 4:3 2.7K calibration on the MAX's 16:9 848x480 clip is a warning
+    (shown although the placeholders fail the check); 4:3 onto 4:3 stays
+    information, and a pinhole calibration at another size is a problem."""
+    from agrumi.realdata import check_intrinsics_resolution
+
+    r = CliRunner().invoke(app, ["check", str(fresh_session)])
+    assert r.exit_code == 1, r.output
+    assert (f"warning: {fresh_session / 'session.yaml'}: onboard.intrinsics: a 4:3 calibration (2704x2028) scaled onto a 16:9 "
+            "video (848x480)") in r.output, r.output
+    assert run_check(fresh_session).warnings and not any("scaled to 848x480" in x for x in run_check(fresh_session).info)
+    assert check_intrinsics_resolution((2704, 2028), (480, 360), "onboard.intrinsics") == (
+        "info", "onboard.intrinsics: 2704x2028 scaled to 480x360 as UMI scales it")
+    assert check_intrinsics_resolution((2704, 2028), (2704, 2028), "x") == ("info", "x: calibrated at 2704x2028, the video's size")
+    level, msg = check_intrinsics_resolution((1920, 1080), (854, 480), "x")  # 16:9 and 854x480 are one aspect within 2 %
+    assert level == "info", msg
+    level, msg = check_intrinsics_resolution((2704, 2028), (1920, 1080), "x")
+    assert level == "warning" and msg.startswith("x: a 4:3 calibration (2704x2028) scaled onto a 16:9 video (1920x1080)"), msg
+    assert check_intrinsics_resolution((1280, 720), (800, 450), "cam", scalable=False)[0] == "problem"
+
+
+def test_init_writes_absolute_paths_so_the_session_can_move(shared_data, tmp_path, monkeypatch):
+    """Inputs outside the session folder (absolute, or relative to where init
+    runs) are written absolute, inputs inside it relative: the moved folder
+    still finds every video."""
+    s = tmp_path / "a/s"
+    (s / "clips").mkdir(parents=True)
+    (s / "clips/cal.mp4").symlink_to(shared_data / "gopro/karma.mp4")
+    monkeypatch.chdir(shared_data / "gopro")
+    r = CliRunner().invoke(app, ["init", str(s), "--onboard", "max-heromode.mp4", "--gripper-calibration", str(s / "clips/cal.mp4"),
+                                 "--external", f"cam0={shared_data / 'gopro/karma.mp4'}", "--external", "cam1=karma.mp4", "--quiet"])
+    assert r.exit_code == 0, r.output
+    cfg = read_yaml(s / "session.yaml")
+    assert cfg["onboard"]["video"] == str(shared_data / "gopro/max-heromode.mp4")
+    assert cfg["onboard"]["gripper_calibration"] == "clips/cal.mp4" and cfg["onboard"]["imu"]["path"] == "onboard/imu_data.json"
+    assert [c["video"] for c in cfg["external_cameras"].values()] == [str(shared_data / "gopro/karma.mp4")] * 2
+    moved = tmp_path / "elsewhere/deeper/moved"
+    moved.parent.mkdir(parents=True)
+    shutil.move(s, moved)
+    from agrumi.config import load_session
+
+    sess = load_session(moved, needs="onboard")
+    assert sess.path(sess.config.onboard.video).is_file() and sess.path(sess.config.onboard.gripper_calibration).is_file()
+    problems = run_check(moved).problems
+    assert not any("file not found" in p for p in problems) and len(problems) == 4 + 1 + 2 * 3, problems
+
+
+def test_init_from_umi_matches_the_calibration_clip_by_camera_serial(shared_data, tmp_path):
+    """A UMI demos folder with clips of two GoPros: each demo gets its own
+    camera's clip, a demo whose camera has none gets none and a warning that
+    says so; the IMU's rate is measured (385 Hz on the HERO5 clip, 197 Hz on
+    the MAX), the header names no trajectory file that is not there, and a
+    folder that does not exist is reported as such."""
+    gopro, demos = shared_data / "gopro", tmp_path / "umi/demos"
+    max_demo, hero_demo = demos / "demo_C3353424500199_2019.11.18_15.44.35.333667", demos / "demo_C3441328164125_2017.04.17_19.26.48.133467"
+    max_cal = demos / "gripper_calibration_C3353424500199_2019.11.18_15.40.00.000000"
+    other_cal = demos / "gripper_calibration_C0000000000001_2019.11.18_15.30.00.000000"
+    for d, clip in ((max_demo, "max-heromode.mp4"), (hero_demo, "karma.mp4"), (max_cal, "max-heromode.mp4"),
+                    (other_cal, "karma.mp4"), (demos / "mapping", "karma.mp4")):
+        d.mkdir(parents=True)
+        (d / "raw_video.mp4").symlink_to(gopro / clip)
+    from agrumi.gopro import run_imu
+
+    run_imu(gopro / "karma.mp4", hero_demo / "imu_data.json")  # as UMI's 01_extract_gopro_imu.py leaves it
+    r = CliRunner().invoke(app, ["init", str(tmp_path / "out"), "--from-umi", str(tmp_path / "umi")])
+    assert r.exit_code == 0, r.output
+    assert "Wrote 2 sessions" in r.output, r.output
+    assert (f"warning: {hero_demo.name}: no gripper calibration clip of camera C3441328164125 in {demos} (clips of cameras: "
+            "C0000000000001, C3353424500199); segment calibrates the width from the demo itself") in " ".join(r.output.split()), r.output
+    m, h = (read_yaml(tmp_path / "out" / d.name / "session.yaml") for d in (max_demo, hero_demo))
+    assert m["onboard"]["gripper_calibration"] == str(max_cal / "raw_video.mp4") and "gripper_calibration" not in h["onboard"]
+    assert m["onboard"]["video"] == str(max_demo / "raw_video.mp4") and h["onboard"]["imu"]["path"] == str(hero_demo / "imu_data.json")
+    assert abs(h["onboard"]["imu"]["rate_hz"] - 385.115) < 0.01 and abs(m["onboard"]["imu"]["rate_hz"] - 197.455) < 0.01
+    header = (tmp_path / "out" / hero_demo.name / "session.yaml").read_text().split("format_version")[0]
+    assert "camera_trajectory.csv" in header and "'agrumi evaluate --orbslam'" not in header and "No UMI ORB-SLAM3 trajectory" in header
+    assert "no gripper calibration clip of camera C3441328164125" in header
+    r = CliRunner().invoke(app, ["init", str(tmp_path / "out2"), "--from-umi", str(tmp_path / "nowhere")])
+    assert r.exit_code == 1 and f"agrumi: error: {tmp_path / 'nowhere'}: not found" in r.output, r.output

@@ -39,8 +39,9 @@ class CalibrationResult:
     camera: PinholeCamera
     rms_px: float
     views_used: int
-    frames_read: int
+    frames_sampled: int  # every step-th frame: the ones searched for the board
     output: Path | None = None
+    frames_decoded: int = 0  # what the progress bar counts
 
 
 def calibrate_charuco(frames, spec: BoardSpec, max_views: int = 40, min_corners: int = 12,
@@ -81,6 +82,7 @@ def run_calibrate_camera(video: str | Path, out: str | Path, spec: BoardSpec = B
     video, out = Path(video), Path(out)
     if out.resolve() == video.resolve():
         raise InputError(f"{out}: the output would overwrite the video; choose another path")
+    io.check_can_write(out, "intrinsics")
     frames = []
     with VideoReader(video) as r:
         n = len(r.index().pts)
@@ -90,4 +92,4 @@ def run_calibrate_camera(video: str | Path, out: str | Path, spec: BoardSpec = B
             progress("calibrate-camera", k + 1, n)
     cam, rms, used = calibrate_charuco(frames, spec, fit_k3=fit_k3)
     io.write_pinhole_intrinsics(out, cam)
-    return CalibrationResult(cam, rms, used, len(frames), out)
+    return CalibrationResult(cam, rms, used, len(frames), out, frames_decoded=n)

@@ -3,12 +3,20 @@ functions and prints their results; no algorithm lives here."""
 
 from __future__ import annotations
 
+import os
+import sys
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator, Optional
 
 import numpy as np
 import typer
+import typer.core
+
+try:  # typer 0.2x carries its own copy of click; older typer uses click itself
+    from typer._click import exceptions as click_errors
+except ImportError:  # pragma: no cover
+    from click import exceptions as click_errors
 from rich.console import Console
 from rich.progress import (
     BarColumn,
@@ -23,23 +31,66 @@ from . import __version__
 from .errors import AgrumiError
 from .progress import ProgressFn, no_progress
 
+class _OneLineErrors(typer.core.TyperGroup):
+    """Usage errors (a bad option value, a missing argument) as one line on
+    stderr and exit 1, like every other agrumi error, instead of click's
+    multi-line panel; ``AGRUMI_DEBUG=1`` shows click's own report."""
+
+    def main(self, *args, standalone_mode: bool = True, **kwargs):
+        if not standalone_mode or os.environ.get("AGRUMI_DEBUG"):
+            return super().main(*args, standalone_mode=standalone_mode, **kwargs)
+        try:
+            rv = super().main(*args, standalone_mode=False, **kwargs)
+        except click_errors.NoArgsIsHelpError as e:
+            e.show()
+            sys.exit(e.exit_code)
+        except click_errors.ClickException as e:
+            _configure_consoles()
+            err.print(f"[bold red]agrumi: error:[/] {_usage_line(e)}", highlight=False, soft_wrap=True, markup=True)
+            sys.exit(1)
+        except (typer.Abort, KeyboardInterrupt):
+            sys.exit(1)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _usage_line(e: click_errors.ClickException) -> str:
+    from rich.markup import escape
+
+    msg = " ".join(e.format_message().split())
+    ctx = getattr(e, "ctx", None)
+    where = f" (see 'agrumi {ctx.info_name} --help')" if ctx is not None and ctx.parent is not None else " (see 'agrumi --help')"
+    return escape(msg + where)
+
+
 app = typer.Typer(
     name="agrumi",
     help="Task samples and 6-DoF trajectories from one continuous hand-held-gripper demonstration.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    cls=_OneLineErrors,
 )
 out = Console()
 err = Console(stderr=True)
+
+
+def _configure_consoles() -> None:
+    """Output that is not a terminal (a pipe, a log) gets whole lines: no
+    wrapping at 80 columns, tables at their natural width, no progress bars."""
+    for c in (out, err):
+        if not c.is_terminal:
+            c.soft_wrap = True
+            c.width = 10_000
+
 
 QuietOpt = typer.Option(False, "--quiet", "-q", help="Print nothing but errors.")
 
 
 @contextmanager
 def _progress(quiet: bool) -> Iterator[ProgressFn]:
-    """A rich progress bar per label, unless quiet."""
-    if quiet:
+    """A rich progress bar per label, unless quiet or stderr is not a terminal
+    (a log would fill with the bars' redraws)."""
+    if quiet or not err.is_terminal:
         yield no_progress
         return
     bars = Progress(TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=err, transient=False)
@@ -54,18 +105,30 @@ def _progress(quiet: bool) -> Iterator[ProgressFn]:
         yield update
 
 
-def _fail(e: AgrumiError) -> None:
-    err.print(f"[bold red]agrumi: error:[/] {e}", highlight=False, soft_wrap=True)
+def _fail(e: Exception) -> None:
+    from rich.markup import escape
+
+    err.print(f"[bold red]agrumi: error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
     raise typer.Exit(1)
 
 
 def _run(quiet: bool, fn, *args, **kwargs):
-    """Call a library function with progress bars; a known error becomes one line and exit 1."""
+    """Call a library function with progress bars; a known error becomes one
+    line and exit 1 (``AGRUMI_DEBUG=1``: the traceback too)."""
     try:
         with _progress(quiet) as progress:
             return fn(*args, progress=progress, **kwargs)
     except AgrumiError as e:
+        if os.environ.get("AGRUMI_DEBUG"):
+            raise
         _fail(e)
+    except OSError as e:
+        # the library turns its own file handling's errors into AgrumiError;
+        # this is the boundary for the rest (a file vanishing under a reader)
+        if os.environ.get("AGRUMI_DEBUG"):
+            raise
+        where = f"{e.filename}: " if e.filename else ""
+        _fail(OSError(f"{where}{e.strerror or e} (set AGRUMI_DEBUG=1 for the traceback)"))
 
 
 def _version(value: bool) -> None:
@@ -74,9 +137,17 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
+def _positive(value: float | None) -> float | None:
+    """A typer callback: a number that must be above zero (typer's ``min`` is inclusive)."""
+    if value is not None and not value > 0:
+        raise typer.BadParameter(f"{value:g} is not above 0")
+    return value
+
+
 @app.callback()
 def main(version: Optional[bool] = typer.Option(None, "--version", callback=_version, is_eager=True, help="Show the version.")) -> None:
     """agrumi: from one continuous on-board video to training-ready task samples."""
+    _configure_consoles()
 
 
 @app.command()
@@ -84,9 +155,9 @@ def simulate(
     out_dir: Path = typer.Argument(..., help="Folder to write the session into."),
     preset: str = typer.Option("quick", help="quick (tests, ~15 s), paper (the paper's experiment) or occlusion (paper, every external camera blind 1 s in every 5 s)."),
     seed: int = typer.Option(0, help="Random seed: the same seed gives the same session."),
-    tasks: Optional[int] = typer.Option(None, help="Number of apples to harvest (default: the preset's)."),
-    cameras: Optional[int] = typer.Option(None, help="Number of external cameras (default 2, at most 4)."),
-    finger_dropout: Optional[float] = typer.Option(None, help="Fraction of frames with unreadable finger markers."),
+    tasks: Optional[int] = typer.Option(None, min=1, help="Number of apples to harvest (default: the preset's)."),
+    cameras: Optional[int] = typer.Option(None, min=2, max=4, help="Number of external cameras (default 2, at most 4)."),
+    finger_dropout: Optional[float] = typer.Option(None, min=0.0, max=1.0, help="Fraction of frames with unreadable finger markers."),
     storage_occluded: bool = typer.Option(False, "--storage-occluded", help="A leaf sways in front of the storage marker."),
     overwrite: bool = typer.Option(False, help="Replace OUT_DIR if it is not empty."),
     quiet: bool = QuietOpt,
@@ -112,6 +183,8 @@ def segment(
     from .segment import run_segment
 
     r = _run(quiet, run_segment, session, clips=clips, suggest=suggest)
+    for w in r.warnings:  # on stderr, --quiet or not
+        err.print(f"[yellow]warning: {w}[/]", highlight=False, soft_wrap=True)
     if quiet:
         return
     _print_tasks(r)
@@ -139,7 +212,7 @@ def _print_tasks(r) -> None:
 def calibrate_rig(
     session: Path = typer.Argument(..., help="Session folder (or its session.yaml)."),
     refine: bool = typer.Option(False, "--refine", help="Then a bundle adjustment over tag and body-marker corners."),
-    frames: int = typer.Option(60, help="Frames per external camera to read the tags in."),
+    frames: int = typer.Option(60, min=1, help="Frames per external camera to read the tags in."),
     quiet: bool = QuietOpt,
 ) -> None:
     """Put the external cameras in one frame from the AprilTags under them (output/rig.json)."""
@@ -205,7 +278,7 @@ def localize(
 def track(
     session: Path = typer.Argument(..., help="Session folder (or its session.yaml)."),
     method: str = typer.Option("smoother", help="smoother (ESKF + RTS, the default), eskf (forward only), rl (robot_localization's EKF, the paper's method) or markers (interpolated marker poses)."),
-    max_imu_gap: float = typer.Option(0.1, help="Longest IMU gap (s) accepted; a longer one is an error."),
+    max_imu_gap: float = typer.Option(0.1, callback=_positive, help="Longest IMU gap (s) accepted; a longer one is an error."),
     refine_rig: bool = typer.Option(False, "--refine-rig", help="Re-pose each camera but the first against the IMU and the other cameras' fused trajectory (helps a rig without calibrate-rig --refine); writes output/rig_refined.json."),
     quiet: bool = QuietOpt,
 ) -> None:
@@ -286,15 +359,15 @@ def fuse(
     imu_extrinsic: Optional[str] = typer.Option(None, help="The IMU's pose in the body frame: x,y,z,qx,qy,qz,qw (default identity)."),
     time_offset: float = typer.Option(0.0, help="IMU time minus pose time (s); with --estimate-time-offset, the starting guess."),
     estimate_time_offset: bool = typer.Option(False, "--estimate-time-offset", help="Find the offset from the gyro against the poses' rotation."),
-    offset_search: float = typer.Option(1.0, help="With --estimate-time-offset: search +- this many seconds around --time-offset."),
-    gyro_noise: Optional[float] = typer.Option(None, help="Gyro noise density (rad/s/sqrt(Hz)); default UMI's GoPro value, 1.5e-3."),
-    accel_noise: Optional[float] = typer.Option(None, help="Accelerometer noise density (m/s^2/sqrt(Hz)); default 1.7e-2."),
-    gyro_walk: Optional[float] = typer.Option(None, help="Gyro bias random walk (rad/s^2/sqrt(Hz)); default 5e-5."),
-    accel_walk: Optional[float] = typer.Option(None, help="Accelerometer bias random walk (m/s^3/sqrt(Hz)); default 5.5e-3."),
-    pos_std: float = typer.Option(0.002, help="Position std (m) of poses without covariance columns."),
-    rot_std: float = typer.Option(0.2, help="Rotation std (deg) of poses without covariance columns."),
-    rate: Optional[float] = typer.Option(None, help="Output at this rate (Hz) over the poses' span instead of at the pose timestamps."),
-    max_imu_gap: float = typer.Option(0.1, help="Longest IMU gap (s) accepted; a longer one is an error."),
+    offset_search: float = typer.Option(1.0, callback=_positive, help="With --estimate-time-offset: search +- this many seconds around --time-offset."),
+    gyro_noise: Optional[float] = typer.Option(None, callback=_positive, help="Gyro noise density (rad/s/sqrt(Hz)); default UMI's GoPro value, 1.5e-3."),
+    accel_noise: Optional[float] = typer.Option(None, callback=_positive, help="Accelerometer noise density (m/s^2/sqrt(Hz)); default 1.7e-2."),
+    gyro_walk: Optional[float] = typer.Option(None, callback=_positive, help="Gyro bias random walk (rad/s^2/sqrt(Hz)); default 5e-5."),
+    accel_walk: Optional[float] = typer.Option(None, callback=_positive, help="Accelerometer bias random walk (m/s^3/sqrt(Hz)); default 5.5e-3."),
+    pos_std: float = typer.Option(0.002, callback=_positive, help="Position std (m) of poses without covariance columns."),
+    rot_std: float = typer.Option(0.2, callback=_positive, help="Rotation std (deg) of poses without covariance columns."),
+    rate: Optional[float] = typer.Option(None, callback=_positive, help="Output at this rate (Hz) over the poses' span instead of at the pose timestamps."),
+    max_imu_gap: float = typer.Option(0.1, callback=_positive, help="Longest IMU gap (s) accepted; a longer one is an error."),
     quality: Optional[Path] = typer.Option(None, help="Also write t,pos_std_m,rot_std_deg,since_update_s to this CSV."),
     quiet: bool = QuietOpt,
 ) -> None:
@@ -337,7 +410,7 @@ def ape(
     format: str = typer.Option("tum", "--format", help="tum, euroc, umi (camera_trajectory.csv) or motive (OptiTrack CSV)."),
     est_format: Optional[str] = typer.Option(None, help="The estimate's format, if it differs from --format."),
     align: str = typer.Option("se3", help="se3 (Umeyama), sim3 (with scale, monocular SLAM) or none."),
-    max_diff: float = typer.Option(0.01, help="Largest time difference (s) of associated poses."),
+    max_diff: float = typer.Option(0.01, callback=_positive, help="Largest time difference (s) of associated poses."),
     sync: str = typer.Option("nearest", help="nearest (evo's association) or interpolate (the reference read at the estimate's instants)."),
     offset: Optional[float] = typer.Option(0.0, help="Added to the estimate's times (s)."),
     estimate_offset: bool = typer.Option(False, "--estimate-offset", help="Estimate the offset from the angular speeds instead."),
@@ -373,7 +446,7 @@ def evaluate(
     estimate_orbslam_offset: bool = typer.Option(False, "--estimate-orbslam-offset", help="Estimate it from the angular speeds."),
     estimate: list[str] = typer.Option([], help="Another estimate: NAME=FILE or NAME=FILE:FORMAT (repeatable)."),
     align: str = typer.Option("se3", help="Alignment of ORB-SLAM3 and the other estimates (agrumi's own: none)."),
-    max_diff: float = typer.Option(0.01, help="Largest time difference (s) of associated poses."),
+    max_diff: float = typer.Option(0.01, callback=_positive, help="Largest time difference (s) of associated poses."),
     quiet: bool = QuietOpt,
 ) -> None:
     """Every method per task and over the session against the reference: output/evaluation.json and output/figures/."""
@@ -430,7 +503,10 @@ def markers(
     """Printable sheets of every marker at true size: fingers, cube, lateral, storage and the cameras' AprilTags."""
     from .pipeline import run_markers
 
-    n = _run(quiet, run_markers, pdf, session)
+    notes: list[str] = []
+    n = _run(quiet, run_markers, pdf, session, notes=notes)
+    for w in notes:  # markers left out (placeholders): on stderr, --quiet or not
+        err.print(f"[yellow]warning: {w}[/]", highlight=False, soft_wrap=True)
     if not quiet:
         out.print(f"Wrote {pdf}: {n} pages. Print at 100 % (no 'fit to page') and measure the 100 mm bar.")
 
@@ -450,7 +526,10 @@ def init(
     from .realdata import run_init, run_init_from_umi
 
     if from_umi is not None:
-        paths = _run(quiet, run_init_from_umi, session, from_umi)
+        notes: list[str] = []
+        paths = _run(quiet, run_init_from_umi, session, from_umi, notes=notes)
+        for line in notes:
+            err.print(f"[yellow]warning:[/] {line}", highlight=False, soft_wrap=True)
         if not quiet:
             out.print(f"Wrote {len(paths)} sessions under {session}, one per UMI demo: " + ", ".join(p.parent.name for p in paths))
         return
@@ -480,6 +559,8 @@ def check(
     if not quiet:
         for line in r.info:
             out.print(line, highlight=False)
+    for line in r.warnings:
+        err.print(f"[yellow]warning:[/] {line}", highlight=False, soft_wrap=True)
     for line in r.problems:
         err.print(f"[bold red]problem:[/] {line}", highlight=False, soft_wrap=True)
     if not r.ok:
@@ -494,10 +575,10 @@ def calibrate_camera(
     output: Path = typer.Option(..., "--output", "-o", help="The pinhole intrinsics JSON (what session.yaml points to)."),
     board: str = typer.Option("charuco", help="The board type (charuco)."),
     squares: str = typer.Option("7x5", help="Squares across x down, e.g. 7x5."),
-    square: float = typer.Option(0.04, help="Square edge (m)."),
-    marker: float = typer.Option(0.03, help="Marker edge (m)."),
+    square: float = typer.Option(0.04, callback=_positive, help="Square edge (m)."),
+    marker: float = typer.Option(0.03, callback=_positive, help="Marker edge (m)."),
     dictionary: str = typer.Option("DICT_5X5_100", help="The board's ArUco dictionary."),
-    step: int = typer.Option(5, help="Use every STEP-th frame."),
+    step: int = typer.Option(5, min=1, help="Use every STEP-th frame."),
     k3: bool = typer.Option(False, "--k3", help="Also fit k3 (strong distortion)."),
     quiet: bool = QuietOpt,
 ) -> None:
@@ -518,7 +599,7 @@ def calibrate_camera(
         c = r.camera
         out.print(f"{c.width}x{c.height}: fx {c.fx:.2f}, fy {c.fy:.2f}, cx {c.cx:.2f}, cy {c.cy:.2f}, distortion "
                   f"{[round(d, 5) for d in c.dist]}; RMS {r.rms_px:.3f} px over {r.views_used} views "
-                  f"({r.frames_read} frames read). Wrote {output}")
+                  f"(of {r.frames_sampled} frames searched, 1 in {step} of the {r.frames_decoded} decoded). Wrote {output}")
 
 
 @app.command()
@@ -526,10 +607,10 @@ def export(
     sessions: list[Path] = typer.Argument(..., help="Session folders (each segmented and tracked)."),
     output: Path = typer.Option(..., "--output", "-o", help="umi: the replay buffer, e.g. dataset.zarr.zip; lerobot: a folder."),
     format: str = typer.Option("umi", "--format", help="umi (UMI's zarr replay buffer) or lerobot (LeRobotDataset v3.0)."),
-    max_pos_std: float = typer.Option(0.01, help="Drop a task whose fused position std exceeds this anywhere (m)."),
-    max_gap: float = typer.Option(2.0, help="Drop a task that goes longer than this without a marker pose (s)."),
-    max_lost: int = typer.Option(10, help="Drop a task with more frames outside the marker poses' span (UMI: 10)."),
-    min_frames: int = typer.Option(24, help="Drop a task shorter than this (frames; UMI's min_episode_length)."),
+    max_pos_std: float = typer.Option(0.01, callback=_positive, help="Drop a task whose fused position std exceeds this anywhere (m)."),
+    max_gap: float = typer.Option(2.0, callback=_positive, help="Drop a task that goes longer than this without a marker pose (s)."),
+    max_lost: int = typer.Option(10, min=0, help="Drop a task with more frames outside the marker poses' span (UMI: 10)."),
+    min_frames: int = typer.Option(24, min=1, help="Drop a task shorter than this (frames; UMI's min_episode_length)."),
     out_res: str = typer.Option("224,224", help="Image width,height."),
     compression_level: int = typer.Option(99, help="JPEG XL level of the umi images (UMI: 99, lossy)."),
     mirror: str = typer.Option("keep", help="keep, mask (UMI's --no_mirror) or swap (UMI's --mirror_swap) the gripper's mirrors."),

@@ -3,9 +3,14 @@
 Every field is documented in docs/session-format.md. Paths are relative to the
 session folder. Loading never repairs anything: an unknown key, a missing file or
 a wrong shape raises ``ConfigError`` with one line naming the file and the field.
+The one leniency: ``load_session(needs=...)`` lets a stage past the PLACEHOLDER
+values ``agrumi init`` wrote in fields it does not read (stand-ins, named in
+``Session.placeholders``).
 """
 
 from __future__ import annotations
+
+import os
 
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,10 +45,23 @@ ArucoDictionary = Literal[
 
 def _existing_file(value: str, info: ValidationInfo) -> str:
     """A path relative to the session folder that must name an existing file."""
-    root = (info.context or {}).get("root")
-    if root is not None and not (Path(root) / value).is_file():
-        raise ValueError(f"file not found: '{value}' (expected a path relative to the session folder {root})")
+    ctx = info.context or {}
+    root = ctx.get("root")
+    if ctx.get("placeholders_ok") and _is_placeholder(value):
+        return value  # load_session(needs=...): a file the stage does not read
+    if root is not None:
+        try:
+            found = (Path(root) / value).is_file()
+        except OSError as e:  # e.g. a name too long for the file system
+            raise ValueError(f"not a usable path: '{value[:80]}...' ({e.strerror or e})") from None
+        if not found:
+            raise ValueError(f"file not found: '{value}' (expected a path relative to the session folder {root}, or absolute)")
     return value
+
+
+def _is_placeholder(value: object) -> bool:
+    """A value ``agrumi init`` left for the user to fill in."""
+    return isinstance(value, str) and value.startswith("PLACEHOLDER")
 
 
 InputFile = Annotated[str, AfterValidator(_existing_file)]
@@ -240,14 +258,21 @@ class SessionConfig(Strict):
         return self
 
 
-def _format_one(source: str, e: dict) -> str:
+def _field_loc(e: dict) -> list:
+    """Where an error is; for a placeholder, the field, not the union branch pydantic tried."""
     loc_parts = list(e["loc"])
+    if _is_placeholder(e.get("input")):
+        while loc_parts and not isinstance(loc_parts[-1], str) or (loc_parts and loc_parts[-1] in ("matrix", "translation")):
+            loc_parts.pop()
+    return loc_parts
+
+
+def _format_one(source: str, e: dict) -> str:
+    loc_parts = _field_loc(e)
     msg = e["msg"].removeprefix("Value error, ")
     value = e.get("input")
-    if isinstance(value, str) and value.startswith("PLACEHOLDER"):
+    if _is_placeholder(value):
         msg = f"still a placeholder: {value.removeprefix('PLACEHOLDER').lstrip(': ')}"
-        while loc_parts and not isinstance(loc_parts[-1], str) or (loc_parts and loc_parts[-1] in ("matrix", "translation")):
-            loc_parts.pop()  # pydantic's union branches: report the field, not the alternative it tried
     elif e["type"] == "extra_forbidden":
         msg = "unknown key"
     elif e["type"] in ("missing", "too_long") and loc_parts and isinstance(loc_parts[-1], int):
@@ -255,8 +280,9 @@ def _format_one(source: str, e: dict) -> str:
         msg = "has the wrong number of elements"
     elif e["type"] == "missing":
         msg = "required field is missing"
-    loc = ".".join(str(p) for p in loc_parts) or "(top level)"
-    return f"{source}: {loc}: {msg}"
+    loc = ".".join(str(p) if str(p).isprintable() else repr(p) for p in loc_parts) or "(top level)"
+    # one line, whatever the keys and values hold
+    return " ".join(f"{source}: {loc}: {msg}".split())
 
 
 def _format_error(source: str, err: ValidationError) -> str:
@@ -287,15 +313,89 @@ def validate_config(data: object, root: Path | None, source: str = "session.yaml
         raise ConfigError(_format_error(source, e)) from None
 
 
+#: UMI's TCP in the GoPro's camera frame (06_generate_dataset_plan.py: 0.086 m
+#: down to the gripper's centre line, 0.01465 m optical centre to mount plus
+#: the 0.205 m mount-to-fingertip default)
+UMI_TCP_OFFSET_M = (0.0, 0.086, 0.01465 + 0.205)
+
+#: What a stage reads of session.yaml (``load_session(needs=...)``): a
+#: placeholder anywhere else does not stop it. Dotted prefixes of the fields.
+STAGE_NEEDS = {
+    # segment: the on-board video and its intrinsics, the finger and storage markers
+    "onboard": ("format_version", "onboard.video", "onboard.intrinsics", "onboard.gripper_calibration", "onboard.mask_polygons",
+                "gripper.dictionary", "gripper.left_finger", "gripper.right_finger", "gripper.finger_nominal_depth_m",
+                "gripper.finger_depth_tolerance_m", "storage_marker", "thresholds", "segmentation", "output_dir"),
+    # markers: only the dictionary; a marker whose id or size is a placeholder is left out
+    "markers": ("format_version", "gripper.dictionary"),
+}
+
+
+def _stand_in(loc: list, k: int):
+    """A valid value for a placeholder the stage does not read (None: none exists).
+    Session.placeholders names each, so nothing mistakes it for the user's."""
+    name = loc[-1] if loc else None
+    if isinstance(name, str) and name.startswith("T_"):
+        return {"matrix": np.eye(4).tolist()}
+    if name == "tcp_offset_m":
+        return list(UMI_TCP_OFFSET_M)  # UMI's gripper: segment masks the fingers' box around it
+    if name == "size_m":
+        return 1.0
+    if name == "id":
+        return 1_000_000 + k  # unique: the id checks must not trip on stand-ins
+    return None
+
+
+def validate_for(data: object, root: Path | None, source: str, needs: str | tuple[str, ...]) -> tuple[SessionConfig, tuple[str, ...]]:
+    """Validate for a stage that reads only ``needs`` (a STAGE_NEEDS key or dotted
+    prefixes): a placeholder elsewhere gets a stand-in and is returned by name;
+    anything else wrong, anywhere, and any placeholder in ``needs`` is a ConfigError."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping at the top level, got {type(data).__name__}")
+    prefixes = STAGE_NEEDS[needs] if isinstance(needs, str) else tuple(needs)
+    seg = data.get("segmentation")
+    if needs == "onboard" and isinstance(seg, dict) and seg.get("distance_from") == "tcp":
+        prefixes += ("gripper.tcp_offset_m",)  # the storage distance is then measured from the TCP
+    try:
+        return SessionConfig.model_validate(data, context={"root": root}), ()
+    except ValidationError as e:
+        errors = e.errors()
+    dotted = lambda loc: ".".join(map(str, loc))  # noqa: E731
+    needed = lambda d: any(d == p or d.startswith(p + ".") for p in prefixes)  # noqa: E731
+    blocking = [x for x in errors if not _is_placeholder(x.get("input")) or needed(dotted(_field_loc(x)))]
+    if not blocking:
+        import copy
+
+        fixed, names = copy.deepcopy(data), []
+        for k, x in enumerate(errors):
+            loc = _field_loc(x)
+            names.append(dotted(loc))
+            value = _stand_in(loc, k)
+            if value is not None:
+                node = fixed
+                for key in loc[:-1]:
+                    node = node[key]
+                node[loc[-1]] = value
+        try:
+            return SessionConfig.model_validate(fixed, context={"root": root, "placeholders_ok": True}), tuple(dict.fromkeys(names))
+        except ValidationError as e2:
+            blocking = e2.errors()
+    more = len(blocking) - 1
+    raise ConfigError(_format_one(source, blocking[0]) + (f" (and {more} more problem{'s' * (more > 1)})" if more else ""))
+
+
 @dataclass(frozen=True)
 class Session:
     """A loaded session: the validated configuration and the folder it lives in."""
 
     root: Path
     config: SessionConfig
+    #: the fields still PLACEHOLDER that the loading stage does not read
+    #: (``load_session(needs=...)``), dotted; the config holds stand-ins there
+    placeholders: tuple[str, ...] = ()
 
     def path(self, relative: str) -> Path:
-        return self.root / relative
+        # normalised: messages name "videos/x.mp4", not "session/../videos/x.mp4"
+        return Path(os.path.normpath(self.root / relative))
 
     @property
     def output(self) -> Path:
@@ -313,18 +413,30 @@ class Session:
         return read_pinhole_intrinsics(self.path(self.config.external_cameras[name].intrinsics))
 
 
-def load_session(path: str | Path) -> Session:
+def load_session(path: str | Path, needs: str | tuple[str, ...] | None = None) -> Session:
     """Load and validate ``SESSION/session.yaml`` (``path`` is the folder or the file),
-    including the calibration files it points to."""
+    including the calibration files it points to. ``needs`` (a STAGE_NEEDS key,
+    e.g. "onboard" for segment): only those fields must be filled in; a
+    placeholder elsewhere is listed in ``Session.placeholders``."""
     from .io import read_openicc_intrinsics, read_pinhole_intrinsics, read_yaml
 
     p = Path(path)
     file = p / "session.yaml" if p.is_dir() else p
     if not file.is_file():
         raise ConfigError(f"{file}: no session.yaml found (run 'agrumi simulate' or 'agrumi init' to make one)")
-    cfg = validate_config(read_yaml(file), file.parent, str(file))
-    session = Session(root=file.parent, config=cfg)
-    read_openicc_intrinsics(session.path(cfg.onboard.intrinsics))
+    if needs is None:
+        cfg, placeholders = validate_config(read_yaml(file), file.parent, str(file)), ()
+    else:
+        cfg, placeholders = validate_for(read_yaml(file), file.parent, str(file), needs)
+    session = Session(root=file.parent, config=cfg, placeholders=placeholders)
+    if not _is_placeholder(cfg.onboard.intrinsics):
+        read_openicc_intrinsics(session.path(cfg.onboard.intrinsics))
     for cam in cfg.external_cameras.values():
-        read_pinhole_intrinsics(session.path(cam.intrinsics))
+        if not _is_placeholder(cam.intrinsics):
+            read_pinhole_intrinsics(session.path(cam.intrinsics))
+    # a stage killed while moving its outputs into place is finished (or its
+    # partial outputs removed) before anything reads them: no mix is ever read
+    from .io import recover_outputs
+
+    recover_outputs(session.output)
     return session

@@ -20,3 +20,7 @@ class FormatError(AgrumiError):
 
 class InputError(AgrumiError):
     """Arguments or data that are well formed but make no sense together."""
+
+
+class OutputError(AgrumiError):
+    """An output that cannot be written: the path and what was being done."""

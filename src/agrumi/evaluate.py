@@ -111,6 +111,8 @@ def run_ape(ref_path: str | Path, est_path: str | Path, *, ref_format: str = "tu
     if sync not in ("nearest", "interpolate"):
         raise InputError(f"--sync: '{sync}' is not one of nearest, interpolate")
     progress("ape", 0, 2)
+    if json_path is not None:
+        io.check_can_write(json_path, "JSON report")
     ref = read(ref_path, ref_format, body)
     est = read(est_path, est_format or ref_format, body)
     if offset is None:
@@ -168,10 +170,11 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
     from .plots import plot_errors_over_time, plot_task_trajectories
 
     session = load_session(session_path)
+    io.check_can_write(session.output, "output", folder=True)
     seg_path = session.output / "segments.json"
     if not seg_path.is_file():
         raise InputError(f"{seg_path}: no task samples (run 'agrumi segment {session.root}' first)")
-    tasks = [t for t in io.read_json(seg_path)["tasks"]]
+    tasks = io.read_segments(seg_path)["tasks"]
     if gt is None:
         gcfg = session.config.groundtruth
         if gcfg is None or not gcfg.trajectory:
@@ -213,14 +216,15 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
                                 "tasks": per_task}
         result.series[name] = res
     progress("evaluate", 2, 3)
-    figs = session.output / "figures"
-    figs.mkdir(exist_ok=True)
-    paths = [session.output / "evaluation.json", figs / "trajectories.png", figs / "errors.png"]
-    he = None if T_body_cam is None else {"T_body_cam": T_body_cam, "estimated": estimated_hand_eye}
-    io.write_json(paths[0], {"reference": str(gt), "hand_eye": he, "tasks": result.tasks, "methods": result.methods})
-    plot_task_trajectories(paths[1], ref, result.series, tasks)
-    plot_errors_over_time(paths[2], result.series, tasks)
-    result.outputs = paths
+    with io.staged_outputs(session.output, "evaluate", owned=("evaluation.json", "figures")) as stage:
+        figs = stage / "figures"
+        figs.mkdir()
+        paths = [stage / "evaluation.json", figs / "trajectories.png", figs / "errors.png"]
+        he = None if T_body_cam is None else {"T_body_cam": T_body_cam, "estimated": estimated_hand_eye}
+        io.write_json(paths[0], {"reference": str(gt), "hand_eye": he, "tasks": result.tasks, "methods": result.methods})
+        plot_task_trajectories(paths[1], ref, result.series, tasks)
+        plot_errors_over_time(paths[2], result.series, tasks)
+    result.outputs = io.final_paths(stage, session.output, paths)
     progress("evaluate", 3, 3)
     return result
 

@@ -23,6 +23,7 @@ holds the session's frames.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -132,7 +133,7 @@ def _need(session: Session, name: str, stage: str) -> Path:
 
 def session_episodes(session: Session, options: ExportOptions) -> tuple[list[Episode], SessionUsage]:
     """The session's tasks that make episodes, and the usage report."""
-    seg = io.read_json(_need(session, "segments.json", "segment"))
+    seg = io.read_segments(_need(session, "segments.json", "segment"))
     tasks = seg.get("tasks", [])
     fps = float(seg["fps"])
     t_tum, xyz, q = io.read_tum(_need(session, "tcp_trajectory.tum", "track"))
@@ -326,20 +327,23 @@ def umi_lowdim(episodes: list[Episode]) -> dict[str, np.ndarray]:
             "robot0_demo_start_pose": start.astype(np.float64), "robot0_demo_end_pose": end.astype(np.float64)}
 
 
-def write_umi_plan(session: Session, episodes: list[Episode]) -> Path:
+def write_umi_plan(session: Session, episodes: list[Episode], out_dir: Path | None = None) -> Path:
     """``output/umi/dataset_plan.pkl`` for the session, beside ``demos/<name>/``
     holding links to the on-board video and its ``tag_detection.pkl`` under
     UMI's names, so ``07_generate_replay_buffer.py output/umi -o X.zarr.zip``
-    runs on it as on a directory from UMI's own pipeline."""
-    root = session.output / "umi"
+    runs on it as on a directory from UMI's own pipeline. ``out_dir``: where
+    ``umi/`` is written (a staging folder), default ``output/``; the links are
+    relative to where it ends up, ``output/umi``."""
+    root = (out_dir or session.output) / "umi"
     demo = root / "demos" / "demo_agrumi"
+    final_demo = session.output / "umi" / "demos" / "demo_agrumi"
     demo.mkdir(parents=True, exist_ok=True)
     for name, target in (("raw_video.mp4", session.path(session.config.onboard.video)),
                          ("tag_detection.pkl", session.output / "tag_detection.pkl")):
         link = demo / name
         if link.is_symlink() or link.exists():
             link.unlink()
-        link.symlink_to(os.path.relpath(target, demo))  # relative: the session folder can move
+        link.symlink_to(os.path.relpath(target, final_demo))  # relative: the session folder can move
     plan = []
     for e in episodes:
         pose = e.tcp_pose()
@@ -379,6 +383,12 @@ def run_export(session_paths: list[str | Path], out: str | Path, fmt: str = "umi
     out = Path(out)
     sessions = [load_session(p) for p in session_paths]
     _check_output(out, sessions, fmt)
+    # before the long work: the dataset's folder and every session's output/
+    io.check_can_write(out, "dataset", folder=(fmt == "lerobot"))
+    io.remove_leftovers(out.parent)
+    if fmt == "umi":
+        for s in sessions:
+            io.check_can_write(s.output / "umi", "UMI plan", folder=True)
     if fmt == "lerobot":
         io.check_lerobot_target(out)
     episodes, usage = [], []
@@ -397,21 +407,29 @@ def run_export(session_paths: list[str | Path], out: str | Path, fmt: str = "umi
     res = ExportResult(fmt, out, len(episodes), total, usage)
     t0 = time.perf_counter()
     if fmt == "umi":
-        for s in sessions:
-            mine = [e for e in episodes if e.session is s]
-            if mine:
-                res.plans.append(write_umi_plan(s, mine))
-        w = io.UmiReplayBufferWriter(out, [e.length for e in episodes], umi_lowdim(episodes),
-                                          (options.out_res[1], options.out_res[0], 3), options.compression_level)
-        try:
-            for i, img in episode_frames(episodes, options, progress):
-                w.write_image(i, img)
-        except BaseException:
-            w.abort()
-            raise
-        w.close()
+        with contextlib.ExitStack() as stack:
+            # each session's plan is staged and moved into place only once the
+            # replay buffer is complete: a killed export leaves the last plans
+            for s in sessions:
+                mine = [e for e in episodes if e.session is s]
+                if mine:
+                    stage = stack.enter_context(io.staged_outputs(s.output, "export", owned=("umi",)))
+                    res.plans.append(s.output / write_umi_plan(s, mine, stage).relative_to(stage))
+            _write_replay_buffer(out, episodes, options, progress)
     else:
         io.write_lerobot(out, episodes, episode_frames(episodes, options, progress), options)
     res.seconds_images = time.perf_counter() - t0
     progress("export", total, total)
     return res
+
+
+def _write_replay_buffer(out: Path, episodes: list[Episode], options: ExportOptions, progress: ProgressFn) -> None:
+    w = io.UmiReplayBufferWriter(out, [e.length for e in episodes], umi_lowdim(episodes),
+                                 (options.out_res[1], options.out_res[0], 3), options.compression_level)
+    try:
+        for i, img in episode_frames(episodes, options, progress):
+            w.write_image(i, img)
+    except BaseException:
+        w.abort()
+        raise
+    w.close()

@@ -191,6 +191,10 @@ def run_imu(video: str | Path, out_json: str | Path | None = None, out_csv: str 
         raise FormatError(f"--axes: '{axes}' is not one of umi, gpmf")
     from . import io
 
+    for target, what in ((out_json, "IMU JSON"), (out_csv, "IMU CSV")):
+        if target is not None:
+            io.check_can_write(target, what)  # before the telemetry is read, not after
+
     video = Path(video)
     for p in (out_json, out_csv):
         if p is not None and Path(p).resolve() == video.resolve():

@@ -250,6 +250,10 @@ def run_localize(session_path: str | Path, progress: ProgressFn = no_progress, r
     if not path.is_file():
         raise InputError(f"{path}: no rig calibration (run 'agrumi calibrate-rig {session.root}' first)")
     rig = {n: T for n, (T, _) in io.read_rig_json(path).items()}
+    io.check_can_write(session.output / "marker_poses.csv", "marker poses")  # before the long work, not after
+    from .realdata import check_stage_videos
+
+    check_stage_videos(session, list(session.config.external_cameras))
     missing = sorted(set(session.config.external_cameras) - set(rig))
     if missing:
         raise InputError(f"{path}: cameras: no pose for {', '.join(missing)} (run 'agrumi calibrate-rig' again)")

@@ -139,42 +139,61 @@ def _trajectory_errors(session, rig: dict, loc) -> tuple[str, str]:
     return rig_txt, f"median {np.median(ep) * 1e3:.1f} mm / {np.median(er):.2f} deg over {len(ep)} frames with >= 2 body markers"
 
 
-def printable_markers(session_path: str | Path | None = None) -> list[tuple[object, float, str]]:
+def printable_markers(session_path: str | Path | None = None, notes: list[str] | None = None) -> list[tuple[object, float, str]]:
     """Every marker of a session (or, without one, of the simulator's layout,
     UMI's ids and sizes) as (image, edge in mm, label): fingers, body cube
-    and lateral markers, the storage marker and each external camera's tag."""
+    and lateral markers, the storage marker and each external camera's tag.
+    Only the ids and sizes must be filled in: a marker whose id or size is
+    still a placeholder is left out, with a line in ``notes``."""
     from .markers import apriltag_image, aruco_marker_image
 
     if session_path is not None:
-        c = load_session(session_path).config
+        s = load_session(session_path, needs="markers")
+        c, ph = s.config, set(s.placeholders)
+        known = lambda where: not ({f"{where}.id", f"{where}.size_m"} & ph)  # noqa: E731
         d = c.gripper.dictionary
-        fingers = [(c.gripper.left_finger, "left finger"), (c.gripper.right_finger, "right finger")]
-        body = [(m, m.group) for m in c.gripper.body_markers]
-        storage = c.storage_marker
-        tags = [(cam.tag.id, cam.tag.size_m, name) for name, cam in c.external_cameras.items()]
+        aruco = [(c.gripper.left_finger, "left finger", "gripper.left_finger"),
+                 (c.gripper.right_finger, "right finger", "gripper.right_finger")]
+        aruco += [(m, m.group, f"gripper.body_markers.{k}") for k, m in enumerate(c.gripper.body_markers)]
+        aruco.append((c.storage_marker, "storage", "storage_marker"))
+        tags = [(cam.tag.id, cam.tag.size_m, name, f"external_cameras.{name}.tag") for name, cam in c.external_cameras.items()]
+        left = [f"{where} ({label})" for _, label, where in aruco if not known(where)]
+        left += [f"the tag under {name} ({where})" for _, _, name, where in tags if not known(where)]
+        aruco = [x for x in aruco if known(x[2])]
+        tags = [x for x in tags if known(x[3])]
+        if notes is not None:
+            notes += [f"Not printed: {x}: its id or size is still a placeholder in session.yaml" for x in left]
     else:
         from .config import Gripper, Marker
         from .sim import scene
 
         g = Gripper(tcp_offset_m=(0.0, 0.0, 0.0))
         d = g.dictionary
-        fingers = [(g.left_finger, "left finger"), (g.right_finger, "right finger")]
-        body = [(Marker(id=m.id, size_m=m.size), m.group) for m in scene.body_markers()]
-        storage = Marker(id=scene.STORAGE_ID, size_m=scene.STORAGE_SIZE)
-        tags = [(k, scene.TAG_SIZE, f"cam{k}") for k in range(2)]  # the simulator's: tag k under camera k
-    items = [(aruco_marker_image(d, m.id, 24), m.size_m * 1e3, f"{d} id {m.id}, {label}, {m.size_m * 1e3:g} mm") for m, label in fingers + body]
-    items.append((aruco_marker_image(d, storage.id, 24), storage.size_m * 1e3, f"{d} id {storage.id}, storage, {storage.size_m * 1e3:g} mm"))
-    items += [(apriltag_image(i, 24), s * 1e3, f"tag36h11 id {i}, under {name}, {s * 1e3:g} mm") for i, s, name in tags]
+        aruco = [(g.left_finger, "left finger", ""), (g.right_finger, "right finger", "")]
+        aruco += [(Marker(id=m.id, size_m=m.size), m.group, "") for m in scene.body_markers()]
+        aruco.append((Marker(id=scene.STORAGE_ID, size_m=scene.STORAGE_SIZE), "storage", ""))
+        tags = [(k, scene.TAG_SIZE, f"cam{k}", "") for k in range(2)]  # the simulator's: tag k under camera k
+    # two lines, so a small marker's cell stays narrow
+    items = [(aruco_marker_image(d, m.id, 24), m.size_m * 1e3, f"{d} id {m.id},\n{label}, {m.size_m * 1e3:g} mm")
+             for m, label, _ in aruco]
+    items += [(apriltag_image(i, 24), s * 1e3, f"tag36h11 id {i},\nunder {name}, {s * 1e3:g} mm") for i, s, name, _ in tags]
     return items
 
 
-def run_markers(out_pdf: str | Path, session_path: str | Path | None = None, progress: ProgressFn = no_progress) -> int:
-    """``agrumi markers --pdf``: printable sheets at true size; returns the page count."""
+def run_markers(out_pdf: str | Path, session_path: str | Path | None = None, progress: ProgressFn = no_progress,
+                notes: list[str] | None = None) -> int:
+    """``agrumi markers --pdf``: printable sheets at true size; returns the page
+    count. Markers left out (placeholders) are named on the first page and in ``notes``."""
+    from .io import check_can_write
     from .plots import marker_sheets
 
+    check_can_write(out_pdf, "marker PDF")
     progress("markers", 0, 1)
-    items = printable_markers(session_path)
+    left_out: list[str] = []
+    items = printable_markers(session_path, left_out)
     # small markers first: they share the first sheets, the big ones follow
-    n = marker_sheets(Path(out_pdf), sorted(items, key=lambda x: x[1]), title="agrumi markers")
+    n = marker_sheets(Path(out_pdf), sorted(items, key=lambda x: x[1]), title="agrumi markers", notes=left_out)
+    if notes is not None:
+        notes += left_out
     progress("markers", 1, 1)
     return n

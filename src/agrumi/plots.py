@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import matplotlib
@@ -95,44 +97,83 @@ A3_MM = (297.0, 420.0)
 SHEET_MARGIN_MM = 15.0
 #: white quiet zone around each marker (the detectors need one), mm
 QUIET_MM = 6.0
+#: between a quiet zone and its label, and between neighbouring cells, mm
+GAP_MM = 2.0
+LABEL_PT = 6.0
+NOTE_PT = 7.0
 
 
-def sheet_size(sizes_mm: list[float]) -> tuple[float, float]:
-    """A4, or A3 when the largest marker and its quiet zone do not fit A4's width."""
-    return A4_MM if max(sizes_mm, default=0) + 2 * (SHEET_MARGIN_MM + QUIET_MM) <= A4_MM[0] else A3_MM
+@lru_cache(maxsize=None)
+def _text_size_mm(text: str, fontsize: float) -> tuple[float, float]:
+    """(width, height) in mm of ``text`` as matplotlib lays it out."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(1, 1), dpi=72)
+    bb = fig.text(0, 0, text, fontsize=fontsize).get_window_extent(FigureCanvasAgg(fig).get_renderer())
+    return bb.width / 72 * 25.4, bb.height / 72 * 25.4
 
 
-def layout_markers(sizes_mm: list[float], page_mm: tuple[float, float] = A4_MM) -> list[tuple[int, float, float]]:
-    """(page, x, y) of each square's lower-left corner in mm, packed in rows from
-    the top of each page, with a quiet zone and room for a label below each."""
-    W, H = page_mm
-    out, page, x, y_top, row_h = [], 0, SHEET_MARGIN_MM, H - SHEET_MARGIN_MM, 0.0
-    for s in sizes_mm:
-        cell_w, cell_h = s + 2 * QUIET_MM, s + 2 * QUIET_MM + 6.0  # 6 mm for the label
-        if s + 2 * SHEET_MARGIN_MM > min(W, H):
-            raise ValueError(f"a {s:g} mm marker does not fit on a {W:g}x{H:g} mm page")
-        if x + cell_w > W - SHEET_MARGIN_MM:  # next row
-            x, y_top, row_h = SHEET_MARGIN_MM, y_top - row_h, 0.0
-        if y_top - cell_h < SHEET_MARGIN_MM:  # next page
-            page, x, y_top, row_h = page + 1, SHEET_MARGIN_MM, H - SHEET_MARGIN_MM, 0.0
-        out.append((page, x + QUIET_MM, y_top - QUIET_MM - s))
-        x += cell_w
-        row_h = max(row_h, cell_h)
-    return out
+def sheet_size(size_mm: float) -> tuple[float, float]:
+    """A4 if the marker with its quiet zone fits A4's width inside the margins, else A3."""
+    for page in (A4_MM, A3_MM):
+        if size_mm + 2 * (SHEET_MARGIN_MM + QUIET_MM) <= page[0]:
+            return page
+    from .errors import InputError
+
+    raise InputError(f"a {size_mm:g} mm marker does not fit on an A3 sheet (at most "
+                     f"{A3_MM[0] - 2 * (SHEET_MARGIN_MM + QUIET_MM):g} mm with its margins)")
 
 
-def marker_sheets(path: Path, items: list[tuple[np.ndarray, float, str]], title: str = "", fmt: str = "pdf", dpi: int = 300) -> int:
-    """Printable pages of markers at true size: items are (image, edge length
-    in mm of the image's outer black square, label). Returns the page count.
-    Print at 100 % (no "fit to page") and check the 100 mm scale bar."""
-    from matplotlib.backends.backend_pdf import PdfPages
+@dataclass(frozen=True)
+class Placement:
+    page: int
+    x: float  # the marker's lower-left corner, mm from the page's lower-left
+    y: float
+    size: float
+    label_box: tuple[float, float, float, float]  # x0, y0, x1, y1 mm; the label's top-left is (x0, y1)
 
-    sizes = [s for _, s, _ in items]
-    W, H = sheet_size(sizes)
-    places = layout_markers(sizes, (W, H))
-    n_pages = max(p for p, _, _ in places) + 1 if places else 0
+
+def layout_markers(sizes_mm: list[float], labels: list[str], notes_mm: float = 0.0) -> tuple[list[tuple[float, float]], list[Placement]]:
+    """(page sizes, each marker's placement): markers in rows from the top of
+    each page in the given order, each cell as wide as its marker's quiet zone or
+    its label, whichever is wider, the label below the quiet zone; A4 pages for
+    every marker that fits A4, then A3 pages for the rest. ``notes_mm`` is kept
+    free at the top of the first page."""
+    pages: list[tuple[float, float]] = []
+    out: list[Placement | None] = [None] * len(sizes_mm)
+    by_page = [(sheet_size(s), i) for i, s in enumerate(sizes_mm)]
+    for page_mm in (A4_MM, A3_MM):
+        todo = [i for p, i in by_page if p == page_mm]
+        if not todo:
+            continue
+        W, H = page_mm
+        pages.append(page_mm)
+        x, y_top, row_h = SHEET_MARGIN_MM, H - SHEET_MARGIN_MM - (notes_mm if len(pages) == 1 else 0.0), 0.0
+        for i in todo:
+            s = sizes_mm[i]
+            lw, lh = _text_size_mm(labels[i], LABEL_PT)
+            w, h = max(s + 2 * QUIET_MM, lw), s + 2 * QUIET_MM + GAP_MM + lh
+            if x + w > W - SHEET_MARGIN_MM:  # next row
+                x, y_top, row_h = SHEET_MARGIN_MM, y_top - row_h, 0.0
+            if y_top - h < SHEET_MARGIN_MM:  # next page
+                pages.append(page_mm)
+                x, y_top, row_h = SHEET_MARGIN_MM, H - SHEET_MARGIN_MM, 0.0
+            label_top = y_top - s - 2 * QUIET_MM - GAP_MM
+            out[i] = Placement(len(pages) - 1, x + QUIET_MM, y_top - QUIET_MM - s, s, (x, label_top - lh, x + lw, label_top))
+            x += w + GAP_MM
+            row_h = max(row_h, h + GAP_MM)
+    return pages, out
+
+
+def marker_figures(items: list[tuple[np.ndarray, float, str]], title: str = "", notes: list[str] = ()) -> tuple[list, list[Placement]]:
+    """The pages of ``marker_sheets`` as matplotlib figures (1 figure unit = 1 mm
+    on paper), with each marker's placement; ``notes`` are printed at the top of
+    the first page."""
+    note_h = (_text_size_mm("\n".join(notes), NOTE_PT)[1] + GAP_MM) if notes else 0.0
+    pages, places = layout_markers([s for _, s, _ in items], [lbl for _, _, lbl in items], note_h)
     figs = []
-    for page in range(n_pages):
+    for page, (W, H) in enumerate(pages):
         fig = plt.figure(figsize=(W / 25.4, H / 25.4))
         ax = fig.add_axes([0, 0, 1, 1])
         ax.set_xlim(0, W)
@@ -141,12 +182,26 @@ def marker_sheets(path: Path, items: list[tuple[np.ndarray, float, str]], title:
         # 100 mm scale bar and the title along the bottom margin
         ax.plot([SHEET_MARGIN_MM, SHEET_MARGIN_MM + 100], [6, 6], color="k", lw=1)
         ax.text(SHEET_MARGIN_MM, 8, "100 mm: print at 100 %, then measure", fontsize=7)
-        ax.text(W - SHEET_MARGIN_MM, 8, f"{title}  page {page + 1}/{n_pages}", fontsize=7, ha="right")
-        for (img, s, label), (p, x, y) in zip(items, places):
-            if p == page:
-                ax.imshow(img, cmap="gray", vmin=0, vmax=255, extent=(x, x + s, y, y + s), interpolation="nearest")
-                ax.text(x, y - QUIET_MM - 0.5, label, fontsize=6, va="top")
+        paper = "A4" if (W, H) == A4_MM else "A3"
+        ax.text(W - SHEET_MARGIN_MM, 8, f"{title}  page {page + 1}/{len(pages)}, {paper}", fontsize=7, ha="right")
+        if page == 0 and notes:
+            ax.text(SHEET_MARGIN_MM, H - SHEET_MARGIN_MM, "\n".join(notes), fontsize=NOTE_PT, va="top")
+        for (img, s, label), pl in zip(items, places):
+            if pl.page == page:
+                ax.imshow(img, cmap="gray", vmin=0, vmax=255, extent=(pl.x, pl.x + s, pl.y, pl.y + s), interpolation="nearest")
+                ax.text(pl.label_box[0], pl.label_box[3], label, fontsize=LABEL_PT, va="top", ha="left")
         figs.append(fig)
+    return figs, places
+
+
+def marker_sheets(path: Path, items: list[tuple[np.ndarray, float, str]], title: str = "", fmt: str = "pdf", dpi: int = 300,
+                  notes: list[str] = ()) -> int:
+    """Printable pages of markers at true size: items are (image, edge length
+    in mm of the image's outer black square, label). Returns the page count.
+    Print at 100 % (no "fit to page") and check the 100 mm scale bar."""
+    from matplotlib.backends.backend_pdf import PdfPages
+
+    figs, _ = marker_figures(items, title, notes)
     with atomic_path(path) as tmp:
         if fmt == "pdf":
             with PdfPages(tmp) as pdf:
@@ -156,4 +211,4 @@ def marker_sheets(path: Path, items: list[tuple[np.ndarray, float, str]], title:
             figs[0].savefig(tmp, dpi=dpi, format=fmt)
     for fig in figs:
         plt.close(fig)
-    return n_pages
+    return len(figs)

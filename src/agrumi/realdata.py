@@ -14,13 +14,14 @@ each placeholder and every other problem, one line each.
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__, io
-from .config import DEFAULT_TASK, ImuNoise, format_errors
+from .config import DEFAULT_TASK, UMI_TCP_OFFSET_M, ImuNoise, format_errors
 from .errors import AgrumiError, ConfigError, InputError
 from .progress import ProgressFn, no_progress
 
@@ -84,8 +85,15 @@ def _imu_block(path: str, rate_hz: float) -> dict:
 
 
 def _rel(path: Path, root: Path) -> str:
-    """A path relative to the session folder (videos are referenced, never copied)."""
-    return os.path.relpath(Path(path).resolve(), root.resolve())
+    """How session.yaml names an input (referenced, never copied): relative to
+    the session folder if inside it, else absolute, so the folder can move."""
+    a, r = os.path.abspath(path), os.path.abspath(root)
+    return os.path.relpath(a, r) if os.path.commonpath([a, r]) == r else a
+
+
+def _gyro_rate_hz(imu_json: Path) -> float:
+    """session.yaml's onboard.imu.rate_hz: the gyroscope's measured rate."""
+    return round(float(io.read_imu_json(imu_json).gyro.rate_hz), 3)
 
 
 def run_init(session_dir: str | Path, onboard: str | Path, externals: dict[str, str | Path], *,
@@ -108,7 +116,7 @@ def run_init(session_dir: str | Path, onboard: str | Path, externals: dict[str, 
     root.mkdir(parents=True, exist_ok=True)
     (root / "onboard").mkdir(exist_ok=True)
     (root / "calibration").mkdir(exist_ok=True)
-    g = run_imu(onboard, root / "onboard/imu_data.json")  # an MP4 without GPMF stops here, clearly
+    run_imu(onboard, root / "onboard/imu_data.json")  # an MP4 without GPMF stops here, clearly
     progress("init", 1, 3)
     if intrinsics is not None:
         intr_rel = "calibration/" + Path(intrinsics).name
@@ -127,7 +135,7 @@ def run_init(session_dir: str | Path, onboard: str | Path, externals: dict[str, 
             "video": _rel(onboard, root),
             "intrinsics": intr_rel,
             **({"gripper_calibration": _rel(gripper_calibration, root)} if gripper_calibration else {}),
-            "imu": _imu_block("onboard/imu_data.json", round(float(g.rates_hz["GYRO"]), 3)),
+            "imu": _imu_block("onboard/imu_data.json", _gyro_rate_hz(root / "onboard/imu_data.json")),
         },
         "gripper": {
             "dictionary": um.dictionary,
@@ -149,7 +157,8 @@ def run_init(session_dir: str | Path, onboard: str | Path, externals: dict[str, 
         "output_dir": "output",
     }
     header = (f"# agrumi session, written by agrumi {__version__} init. Fields: docs/session-format.md\n"
-              f"# Values starting with {PLACEHOLDER} must be filled in; 'agrumi check {root}' lists them.\n"
+              f"# Values starting with {PLACEHOLDER} must be filled in before the stages that read them ('segment' and\n"
+              f"# 'markers' need none of these); 'agrumi check {root}' lists them.\n"
               "# thresholds: the paper's, for apples: check them for your fruit and gripper.\n")
     io.write_yaml(root / "session.yaml", cfg, header)
     progress("init", 3, 3)
@@ -160,10 +169,41 @@ def run_init(session_dir: str | Path, onboard: str | Path, externals: dict[str, 
 class CheckReport:
     problems: list[str] = field(default_factory=list)
     info: list[str] = field(default_factory=list)
+    #: likely wrong but not certainly: printed, not failing the check
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
         return not self.problems
+
+
+def _aspect_name(w: int, h: int) -> str:
+    r = w / h
+    for a, b in ((4, 3), (16, 9), (3, 2), (1, 1), (8, 7), (2, 1), (21, 9)):
+        if abs(r - a / b) / (a / b) < 0.02:
+            return f"{a}:{b}"
+    return f"{r:.2f}:1"
+
+
+def check_intrinsics_resolution(intrinsics_size: tuple[int, int], video_size: tuple[int, int], what: str,
+                                scalable: bool = True) -> tuple[str, str]:
+    """(level, message) for a calibration of ``intrinsics_size`` used on a video
+    of ``video_size``: level "info" (same size, or a scalable calibration of the
+    same aspect ratio: UMI scales it), "warning" (scaled across aspect ratios:
+    another sensor crop, where the scaled model is likely wrong) or "problem"
+    (a calibration that is not scaled, at another size). Aspect ratios within
+    2 % count as one (854x480 and 848x480 are both 16:9)."""
+    (cw, ch), (vw, vh) = intrinsics_size, video_size
+    if (cw, ch) == (vw, vh):
+        return "info", f"{what}: calibrated at {cw}x{ch}, the video's size"
+    if not scalable:
+        return "problem", f"{what}: calibrated at {cw}x{ch} but the video is {vw}x{vh} (calibrate at the recording's resolution)"
+    if abs((vw / vh) / (cw / ch) - 1) < 0.02:
+        return "info", f"{what}: {cw}x{ch} scaled to {vw}x{vh} as UMI scales it"
+    return "warning", (f"{what}: a {_aspect_name(cw, ch)} calibration ({cw}x{ch}) scaled onto a {_aspect_name(vw, vh)} video "
+                       f"({vw}x{vh}): another aspect ratio is usually another sensor crop, which UMI's scaling (the full "
+                       "height kept, the sides cropped or padded) does not model; calibrate in this video mode, or record "
+                       "in the calibration's")
 
 
 def _video_info(path: Path) -> tuple[str | None, tuple[int, int] | None, float, float]:
@@ -225,25 +265,38 @@ def run_check(session_path: str | Path, progress: ProgressFn = no_progress) -> C
         except AgrumiError as e:
             rep.problems.append(f"{file}: onboard.imu.path: {e}")
     progress("check", 3, 4)
-    # calibrations against the videos' resolutions
-    if not rep.problems:
+    # calibrations against the videos' resolutions: the on-board one whenever
+    # its part of the file is sound (placeholders elsewhere do not hide it)
+    wh, sound = sizes.get("onboard.video"), not rep.problems
+    try:
+        s = load_session(root, needs="onboard") if wh else None
+    except ConfigError:
+        s = None  # each of its problems is listed above
+    except AgrumiError as e:  # the intrinsics file's contents
+        s, sound = None, False
+        rep.problems.append(f"{file}: onboard.intrinsics: {e}")
+    if s is not None:
+        cam = s.onboard_camera(*wh)
+        src = io.read_openicc_intrinsics(s.path(s.config.onboard.intrinsics))
+        level, msg = check_intrinsics_resolution((src.width, src.height), wh, "onboard.intrinsics")
+        if level == "info":
+            rep.info.append(f"{msg} (focal {src.fx:.1f} -> {cam.fx:.1f} px)")
+        else:
+            rep.warnings.append(f"{file}: {msg}")
+        if not (0 < cam.cx < wh[0] and 0 < cam.cy < wh[1]):
+            rep.problems.append(f"{file}: onboard.intrinsics: the principal point ({cam.cx:.0f}, {cam.cy:.0f}) falls "
+                                f"outside the {wh[0]}x{wh[1]} video: a calibration of another camera or mode?")
+    if sound:
         s = load_session(root)
         c = s.config
-        wh = sizes.get("onboard.video")
-        if wh:
-            cam = s.onboard_camera(*wh)
-            src = io.read_openicc_intrinsics(s.path(c.onboard.intrinsics))
-            rep.info.append(f"onboard.intrinsics: {src.width}x{src.height} scaled to {wh[0]}x{wh[1]} as UMI scales it "
-                            f"(focal {src.fx:.1f} -> {cam.fx:.1f} px)")
-            if not (0 < cam.cx < wh[0] and 0 < cam.cy < wh[1]):
-                rep.problems.append(f"{file}: onboard.intrinsics: the principal point ({cam.cx:.0f}, {cam.cy:.0f}) falls "
-                                    f"outside the {wh[0]}x{wh[1]} video: a calibration of another camera or mode?")
         for name, ext in c.external_cameras.items():
             wh = sizes.get(f"external_cameras.{name}.video")
             cam = s.external_camera(name)
-            if wh and (cam.width, cam.height) != wh:
-                rep.problems.append(f"{file}: external_cameras.{name}.intrinsics: calibrated at {cam.width}x{cam.height} "
-                                    f"but the video is {wh[0]}x{wh[1]} (calibrate at the recording's resolution)")
+            if wh:
+                level, msg = check_intrinsics_resolution((cam.width, cam.height), wh, f"external_cameras.{name}.intrinsics",
+                                                         scalable=False)
+                if level == "problem":
+                    rep.problems.append(f"{file}: {msg}")
         if np.linalg.norm(c.gripper.tcp_offset_m) > 0.5:
             rep.problems.append(f"{file}: gripper.tcp_offset_m: {np.linalg.norm(c.gripper.tcp_offset_m):.2f} m from the camera "
                                 "is implausible (expected under 0.5 m)")
@@ -251,27 +304,52 @@ def run_check(session_path: str | Path, progress: ProgressFn = no_progress) -> C
     return rep
 
 
-#: UMI's TCP in the GoPro's camera frame (06_generate_dataset_plan.py: 0.086 m
-#: down to the gripper's centre line, 0.01465 m optical centre to mount plus
-#: the 0.205 m mount-to-fingertip default)
-UMI_TCP_OFFSET_M = (0.0, 0.086, 0.01465 + 0.205)
+#: UMI's folder names (00_process_videos.py): the kind, the camera serial from
+#: the MP4's QuickTime:CameraSerialNumber, the start time
+_UMI_FOLDER = re.compile(r"^(demo|gripper_calibration)_(.+)_(\d{4}\.\d\d\.\d\d_\d\d\.\d\d\.\d\d\.\d+)$")
 
 
-def run_init_from_umi(session_dir: str | Path, umi_dir: str | Path, progress: ProgressFn = no_progress) -> list[Path]:
-    """One agrumi session per UMI demo (``demos/demo_*/raw_video.mp4`` with its
-    ``imu_data.json``): the demo's video is the on-board video, UMI's
+def umi_camera_serial(folder: Path) -> str | None:
+    """The camera serial of a UMI demo or gripper calibration folder: from its
+    name, where UMI's 00_process_videos.py writes the MP4's serial, else from the
+    MP4's own GPMF (CASN, the value UMI reads with exiftool); None if neither."""
+    m = _UMI_FOLDER.match(folder.name)
+    if m:
+        return m.group(2)
+    from .gopro import read_gopro_telemetry
+
+    try:
+        return read_gopro_telemetry(folder / "raw_video.mp4").serial
+    except AgrumiError:
+        return None
+
+
+def run_init_from_umi(session_dir: str | Path, umi_dir: str | Path, progress: ProgressFn = no_progress,
+                      notes: list[str] | None = None) -> list[Path]:
+    """One agrumi session per UMI demo (``demos/demo_*/raw_video.mp4``, with its
+    ``imu_data.json`` or the IMU extracted from the MP4): the demo's video is the
+    on-board video, its camera's gripper calibration clip (matched by camera
+    serial, as UMI's 06_generate_dataset_plan.py does) the width's, UMI's
     intrinsics, marker sizes and TCP fill the rest, and no external camera is
-    listed (a UMI session has none): ``segment`` and ``evaluate --orbslam
-    demos/.../camera_trajectory.csv`` run on it. Returns the session.yaml paths."""
+    listed (a UMI session has none): ``segment`` and ``evaluate --orbslam`` run
+    on it. Returns the session.yaml paths; ``notes`` gets one line per demo
+    without a calibration clip of its camera."""
     from .camera import UMI_GOPRO_2_7K
 
     umi, out = Path(umi_dir), Path(session_dir)
+    if not umi.exists():
+        raise InputError(f"{umi}: not found")
+    if not umi.is_dir():
+        raise InputError(f"{umi}: not a folder (expected a UMI session folder with demos/)")
     demos = sorted(d for d in (umi / "demos").glob("demo_*") if (d / "raw_video.mp4").is_file())
     if not demos:
         raise InputError(f"{umi}: no demos/demo_*/raw_video.mp4 (expected UMI's session layout after 00_process_videos.py)")
     if out.exists() and any(out.iterdir()):
         raise InputError(f"{out}: exists and is not empty; init never overwrites (choose another folder)")
-    cal = sorted((umi / "demos").glob("gripper_calibration_*/raw_video.mp4"))
+    clips = {}  # serial -> the first (earliest) clip of that camera
+    for c in sorted((umi / "demos").glob("gripper_calibration_*/raw_video.mp4")):
+        clips.setdefault(umi_camera_serial(c.parent), c)
+    clips.pop(None, None)  # a clip of no known camera matches no demo
     aruco = umi / "aruco_config.yaml"
     um = UmiMarkers.read(aruco if aruco.is_file() else None)
     written = []
@@ -286,12 +364,26 @@ def run_init_from_umi(session_dir: str | Path, umi_dir: str | Path, progress: Pr
 
             run_imu(demo / "raw_video.mp4", root / "imu_data.json")
             imu_json = root / "imu_data.json"
+        serial = umi_camera_serial(demo)
+        cal = clips.get(serial)
+        header = [f"# agrumi session, written by agrumi {__version__} init --from-umi {umi} ({demo.name}).",
+                  "# The storage marker: one of UMI's table markers (ids 12-19); set the one by your storage box."]
+        if cal is None:
+            seen = ", ".join(sorted(clips)) or "none"
+            note = (f"{demo.name}: no gripper calibration clip of camera {serial or '(serial unknown)'} in {umi / 'demos'} "
+                    f"(clips of cameras: {seen}); segment calibrates the width from the demo itself")
+            header.append(f"# {note}.")
+            if notes is not None:
+                notes.append(note)
+        traj = demo / "camera_trajectory.csv"
+        header.append(f"# UMI's ORB-SLAM3 trajectory for 'agrumi evaluate --orbslam': {traj}" if traj.is_file() else
+                      f"# No UMI ORB-SLAM3 trajectory (camera_trajectory.csv) in {demo} yet: UMI's 03_batch_slam.py writes it.")
         cfg = {
             "format_version": 1, "name": demo.name, "task": DEFAULT_TASK,
             "onboard": {
                 "video": _rel(demo / "raw_video.mp4", root), "intrinsics": "calibration/gopro_intrinsics_2_7k.json",
-                **({"gripper_calibration": _rel(cal[0], root)} if cal else {}),
-                "imu": _imu_block(_rel(imu_json, root), 200.0),
+                **({"gripper_calibration": _rel(cal, root)} if cal else {}),
+                "imu": _imu_block(_rel(imu_json, root), _gyro_rate_hz(imu_json)),
             },
             "gripper": {"dictionary": um.dictionary, "left_finger": um.marker(UMI_FINGER_IDS[0]),
                         "right_finger": um.marker(UMI_FINGER_IDS[1]), "tcp_offset_m": list(UMI_TCP_OFFSET_M)},
@@ -300,10 +392,36 @@ def run_init_from_umi(session_dir: str | Path, umi_dir: str | Path, progress: Pr
             "thresholds": dict(DEFAULT_THRESHOLDS),
             "output_dir": "output",
         }
-        header = (f"# agrumi session, written by agrumi {__version__} init --from-umi {umi} ({demo.name}).\n"
-                  "# The storage marker: one of UMI's table markers (ids 12-19); set the one by your storage box.\n"
-                  f"# UMI's ORB-SLAM3 trajectory for 'agrumi evaluate --orbslam': {demo / 'camera_trajectory.csv'}\n")
-        io.write_yaml(root / "session.yaml", cfg, header)
+        io.write_yaml(root / "session.yaml", cfg, "\n".join(header) + "\n")
         written.append(root / "session.yaml")
     progress("init", len(demos), len(demos))
     return written
+
+
+def check_stage_videos(session, cameras: list[str] = (), onboard: bool = False) -> list[str]:
+    """The stages' own check of each video against its intrinsics (not only
+    ``agrumi check``'s): an external calibration at another size is an
+    InputError naming the camera, the sizes and the files; an on-board one
+    scaled across aspect ratios is returned as a warning."""
+    warnings = []
+    todo = [(name, session.path(session.config.external_cameras[name].video), False) for name in cameras]
+    if onboard:
+        todo.append(("onboard", session.path(session.config.onboard.video), True))
+    for name, video, scalable in todo:
+        err, wh, _, _ = _video_info(video)
+        if err is not None:
+            raise InputError(err)
+        if scalable:
+            src = io.read_openicc_intrinsics(session.path(session.config.onboard.intrinsics))
+            where = session.path(session.config.onboard.intrinsics)
+            level, msg = check_intrinsics_resolution((src.width, src.height), wh, "onboard.intrinsics")
+        else:
+            cam = session.external_camera(name)
+            where = session.path(session.config.external_cameras[name].intrinsics)
+            level, msg = check_intrinsics_resolution((cam.width, cam.height), wh, f"external_cameras.{name}.intrinsics",
+                                                     scalable=False)
+        if level == "problem":
+            raise InputError(f"{where}: {msg} ({video} is {wh[0]}x{wh[1]})")
+        if level == "warning":
+            warnings.append(f"{where}: {msg}")
+    return warnings

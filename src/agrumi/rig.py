@@ -592,6 +592,10 @@ def run_calibrate_rig(session_path: str | Path, refine: bool = False, n_frames: 
     if len(session.config.external_cameras) < 2:
         raise InputError(f"{session.root / 'session.yaml'}: external_cameras: {len(session.config.external_cameras)} listed; "
                          "this stage needs two or more (an on-board-only session can be segmented and evaluated)")
+    io.check_can_write(session.output / "rig.json", "rig calibration")  # before the long work, not after
+    from .realdata import check_stage_videos
+
+    check_stage_videos(session, list(session.config.external_cameras))
     cfg = session.config
     mounts = {n: c.tag.T_tag_cam.as_matrix() for n, c in cfg.external_cameras.items()}
     obs, checked, rejected = detect_tags(session, n_frames, progress)

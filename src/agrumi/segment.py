@@ -115,6 +115,7 @@ class SegmentResult:
     detection_rates: dict[str, float]
     outputs: list[Path] = field(default_factory=list)
     suggestions: tuple[dict, list[str]] | None = None
+    warnings: list[str] = field(default_factory=list)  # e.g. intrinsics scaled across aspect ratios
 
 
 def _longest_gap_s(found: np.ndarray, fps: float) -> float:
@@ -127,46 +128,56 @@ def _longest_gap_s(found: np.ndarray, fps: float) -> float:
 
 def run_segment(session_path: str | Path, clips: bool = False, suggest: bool = False, progress: ProgressFn = no_progress) -> SegmentResult:
     """Segment the session's on-board video into task samples and write the outputs."""
-    session = load_session(session_path)
-    cfg = session.config
-    g = cfg.gripper
-    ids = {g.left_finger.id: g.left_finger.size_m, g.right_finger.id: g.right_finger.size_m, cfg.storage_marker.id: cfg.storage_marker.size_m}
-    d = detect_video(session, session.path(cfg.onboard.video), ids, "segment: detect", progress, rotation=True)
-    found = {name: np.array([mid in t for t in d.tag_dicts]) for name, mid in
-             (("left_finger", g.left_finger.id), ("right_finger", g.right_finger.id), ("storage", cfg.storage_marker.id))}
-    if not (found["left_finger"].any() or found["right_finger"].any()):
-        raise InputError(
-            f"{session.path(cfg.onboard.video)}: no finger marker (ids {g.left_finger.id} and {g.right_finger.id}, "
-            f"{g.dictionary}) found in any of the {len(d.tag_dicts)} frames checked (100 %)"
-        )
-    raw = raw_widths(d, session)
-    if cfg.onboard.gripper_calibration:
-        cal_d = detect_video(session, session.path(cfg.onboard.gripper_calibration), ids, "segment: calibration", progress)
-        calibration = calibrate_from_clip(raw_widths(cal_d, session))
-    else:
-        calibration = calibrate_from_demo(raw, cfg.thresholds.max_gripper_width_m)
-    width = raw - calibration.offset_m
-    tcp = np.asarray(g.tcp_offset_m) if cfg.segmentation.distance_from == "tcp" else np.zeros(3)
-    dist = np.array([np.linalg.norm(t[cfg.storage_marker.id]["tvec"] - tcp) if cfg.storage_marker.id in t else np.nan for t in d.tag_dicts])
-    from .events import EventParams, detect_tasks, suggest_thresholds
+    session = load_session(session_path, needs="onboard")  # placeholders of the cameras, body markers, TCP: not read here
+    from .realdata import check_stage_videos
 
-    th, sg = cfg.thresholds, cfg.segmentation
-    params = EventParams(th.max_gripper_width_m, th.max_fruit_size_m, th.storage_leave_distance_m,
-                         release_fraction=sg.release_fraction, min_state_s=sg.min_state_s, max_gap_s=sg.max_gap_s)
-    tasks = detect_tasks(d.times, width, dist, params)
-    result = SegmentResult(tasks, {"max_gripper_width_m": th.max_gripper_width_m, "max_fruit_size_m": th.max_fruit_size_m,
-                                   "storage_leave_distance_m": th.storage_leave_distance_m, "release_fraction": sg.release_fraction,
-                                   "min_state_s": sg.min_state_s, "max_gap_s": sg.max_gap_s, "distance_from": sg.distance_from},
-                           calibration, {k: float(v.mean()) for k, v in found.items()})
-    if suggest:
-        result.suggestions = suggest_thresholds(width, dist)
+    warnings = check_stage_videos(session, onboard=True)
     out = session.output
-    result.outputs += _write_outputs(out, session, d, raw, width, dist, found, result)
-    if clips:
-        result.outputs += _write_clips(out, session, d, tasks, progress)
+    # outputs are staged and moved into place together; the output folder is
+    # checked writable here, before the detection's long work
+    with io.staged_outputs(out, "segment", owned=OUTPUTS + ("clips",)) as stage:
+        cfg = session.config
+        g = cfg.gripper
+        ids = {g.left_finger.id: g.left_finger.size_m, g.right_finger.id: g.right_finger.size_m, cfg.storage_marker.id: cfg.storage_marker.size_m}
+        d = detect_video(session, session.path(cfg.onboard.video), ids, "segment: detect", progress, rotation=True)
+        found = {name: np.array([mid in t for t in d.tag_dicts]) for name, mid in
+                 (("left_finger", g.left_finger.id), ("right_finger", g.right_finger.id), ("storage", cfg.storage_marker.id))}
+        if not (found["left_finger"].any() or found["right_finger"].any()):
+            raise InputError(
+                f"{session.path(cfg.onboard.video)}: no finger marker (ids {g.left_finger.id} and {g.right_finger.id}, "
+                f"{g.dictionary}) found in any of the {len(d.tag_dicts)} frames checked (100 %)"
+            )
+        raw = raw_widths(d, session)
+        if cfg.onboard.gripper_calibration:
+            cal_d = detect_video(session, session.path(cfg.onboard.gripper_calibration), ids, "segment: calibration", progress)
+            calibration = calibrate_from_clip(raw_widths(cal_d, session))
+        else:
+            calibration = calibrate_from_demo(raw, cfg.thresholds.max_gripper_width_m)
+        width = raw - calibration.offset_m
+        tcp = np.asarray(g.tcp_offset_m) if cfg.segmentation.distance_from == "tcp" else np.zeros(3)
+        dist = np.array([np.linalg.norm(t[cfg.storage_marker.id]["tvec"] - tcp) if cfg.storage_marker.id in t else np.nan for t in d.tag_dicts])
+        from .events import EventParams, detect_tasks, suggest_thresholds
+
+        th, sg = cfg.thresholds, cfg.segmentation
+        params = EventParams(th.max_gripper_width_m, th.max_fruit_size_m, th.storage_leave_distance_m,
+                             release_fraction=sg.release_fraction, min_state_s=sg.min_state_s, max_gap_s=sg.max_gap_s)
+        tasks = detect_tasks(d.times, width, dist, params)
+        result = SegmentResult(tasks, {"max_gripper_width_m": th.max_gripper_width_m, "max_fruit_size_m": th.max_fruit_size_m,
+                                       "storage_leave_distance_m": th.storage_leave_distance_m, "release_fraction": sg.release_fraction,
+                                       "min_state_s": sg.min_state_s, "max_gap_s": sg.max_gap_s, "distance_from": sg.distance_from},
+                               calibration, {k: float(v.mean()) for k, v in found.items()})
+        result.warnings = warnings
+        if suggest:
+            result.suggestions = suggest_thresholds(width, dist)
+        written = _write_outputs(stage, session, d, raw, width, dist, found, result)
+        if clips:
+            written += _write_clips(stage, session, d, tasks, progress)
+    result.outputs += io.final_paths(stage, out, written)
     return result
 
 
+#: the files every run writes (clips/ with --clips)
+OUTPUTS = ("segments.json", "signals.csv", "tag_detection.pkl", "segments.png", "onboard_rotation.csv")
 #: output/onboard_rotation.csv: the rotation from the previous frame (rad, camera frame)
 ONBOARD_ROTATION_COLUMNS = ("frame", "t", "rx", "ry", "rz", "n_tracks")
 
@@ -187,7 +198,7 @@ def _task_json(t, found: dict[str, np.ndarray], fps: float) -> dict:
 def _write_outputs(out: Path, session: Session, d: Detections, raw, width, dist, found, result: SegmentResult) -> list[Path]:
     from . import __version__
 
-    paths = [out / "segments.json", out / "signals.csv", out / "tag_detection.pkl", out / "segments.png", out / "onboard_rotation.csv"]
+    paths = [out / name for name in OUTPUTS]
     io.write_json(paths[0], {
         "agrumi_version": __version__,
         "video": session.config.onboard.video,

@@ -121,6 +121,21 @@ def load_imu(session: Session, max_gap_s: float) -> ImuSamples:
     return read_imu_any(session.path(imu_cfg.path), max_gap_s)
 
 
+#: how far (s) the IMU may fall short of either end of the video: the GoPro's
+#: IMU starts with the first frame; more than this is another clip's IMU file
+IMU_COVER_SLACK_S = 1.0
+
+
+def check_imu_covers_video(t_imu: np.ndarray, t_frames: np.ndarray, imu_path: Path, video_path: Path) -> None:
+    if len(t_frames) == 0 or len(t_imu) == 0:
+        return
+    short = max(t_imu[0] - t_frames[0], t_frames[-1] - t_imu[-1])
+    if short > IMU_COVER_SLACK_S:
+        raise InputError(f"{imu_path}: the IMU covers {t_imu[0]:.2f}..{t_imu[-1]:.2f} s and the video {video_path} "
+                         f"{t_frames[0]:.2f}..{t_frames[-1]:.2f} s; expected the IMU to cover the video (within "
+                         f"{IMU_COVER_SLACK_S:g} s): is it another clip's IMU?")
+
+
 def camera_poses(marker_poses: dict, cam: str) -> CameraPoses:
     """A camera's usable poses from marker_poses.csv: frames without a pose, or
     whose single marker is ambiguous, are left out."""
@@ -213,6 +228,7 @@ def timed_inputs(inputs: TrackInputs) -> tuple[TrackInputs, dict]:
 
 def load_track_inputs(session_path: str | Path, max_imu_gap_s: float = 0.1) -> TrackInputs:
     session = load_session(session_path)
+    io.check_can_write(session.output, "output", folder=True)  # before the long work, not after
     mp_path = session.output / "marker_poses.csv"
     if not mp_path.is_file():
         raise InputError(f"{mp_path}: no marker poses (run 'agrumi localize {session.root}' first)")
@@ -225,7 +241,9 @@ def load_track_inputs(session_path: str | Path, max_imu_gap_s: float = 0.1) -> T
     rig_cov = io.read_rig_covariances(rig_path) if rig_path.is_file() else {}
     cameras = {c: with_rig_uncertainty(camera_poses(marker_poses, c), rig_cov.get(c), io.read_rig_json(rig_path)[c][0]
                                        if rig_cov.get(c) is not None else None) for c in sorted(marker_poses)}
-    return TrackInputs(session, load_imu(session, max_imu_gap_s), cameras,
+    imu = load_imu(session, max_imu_gap_s)
+    check_imu_covers_video(imu.t, frame_times, session.path(imu_cfg.path), session.path(session.config.onboard.video))
+    return TrackInputs(session, imu, cameras,
                        imu_cfg.T_imu_cam.as_matrix(),
                        NoiseModel(nz.gyro_noise_density, nz.accel_noise_density, nz.gyro_random_walk, nz.accel_random_walk),
                        frame_times, video_rotation(session, len(frame_times)),
@@ -426,9 +444,8 @@ def run_track(session_path: str | Path, method: str = "smoother", progress: Prog
         inputs, res, corrections = check_rig(inputs, offsets, res)
     progress("track", 2, 3)
     res.verdicts = task_verdicts(inputs, res)
-    res.outputs = write_track_outputs(inputs.session, res)
+    res.outputs = write_track_outputs(inputs.session, res, corrections)
     if corrections is not None:
-        res.outputs.append(write_refined_rig(inputs.session, corrections))
         res.rig_corrections = corrections
     progress("track", 3, 3)
     return res
@@ -478,9 +495,9 @@ def check_rig(inputs: TrackInputs, offsets: dict, res: TrackResult) -> tuple[Tra
     return inputs, res, None
 
 
-def write_refined_rig(session: Session, corrections: dict[str, dict]) -> Path:
-    """``output/rig_refined.json``: rig.json's layout, each refined camera's pose
-    corrected, with the fit's residuals."""
+def write_refined_rig(session: Session, corrections: dict[str, dict], out_dir: Path | None = None) -> Path:
+    """``rig_refined.json`` (in ``out_dir``, default ``output/``): rig.json's
+    layout, each refined camera's pose corrected, with the fit's residuals."""
     path = session.output / "rig.json"
     if not path.is_file():
         raise InputError(f"{path}: not found (run 'agrumi calibrate-rig {session.root}' first)")
@@ -490,14 +507,29 @@ def write_refined_rig(session: Session, corrections: dict[str, dict]) -> Path:
         c = corrections.get(cam)
         res = {} if c is None else {k: v for k, v in c.items() if k != "T_correction"}
         cams[cam] = (T if c is None else c["T_correction"] @ T, off, res)
-    out = session.output / "rig_refined.json"
+    out = (out_dir or session.output) / "rig_refined.json"
     io.write_rig_json(out, cams, method="agrumi track --refine-rig: each camera but the first against the "
                                            "IMU and the other cameras' fused trajectory")
     return out
 
 
-def write_track_outputs(session: Session, res: TrackResult) -> list[Path]:
-    out = session.output
+#: the files ``track`` owns: written together, and a file of an earlier run
+#: that this one does not write (verdicts, the refined rig) removed with them
+TRACK_OUTPUTS = ("trajectory.tum", "tcp_trajectory.tum", "camera_trajectory.csv", "trajectory_quality.csv", "time_offsets.json",
+                 "verdicts.json", "rig_refined.json")
+
+
+def write_track_outputs(session: Session, res: TrackResult, corrections: dict | None = None) -> list[Path]:
+    """Every file of ``track`` (``corrections``: also ``rig_refined.json``),
+    staged and moved into ``output/`` together."""
+    with io.staged_outputs(session.output, "track", owned=TRACK_OUTPUTS) as out:
+        paths = _write_track_files(out, session, res)
+        if corrections is not None:
+            paths.append(write_refined_rig(session, corrections, out))
+    return io.final_paths(out, session.output, paths)
+
+
+def _write_track_files(out: Path, session: Session, res: TrackResult) -> list[Path]:
     p, R = res.T_world_cam[:, :3, 3], res.T_world_cam[:, :3, :3]
     q = Rotation.from_matrix(R).as_quat()
     q[q[:, 3] < 0] *= -1
@@ -530,7 +562,7 @@ def task_verdicts(inputs: TrackInputs, res: TrackResult) -> dict:
 
     session = inputs.session
     seg = session.output / "segments.json"
-    tasks = io.read_json(seg)["tasks"] if seg.is_file() else [
+    tasks = io.read_segments(seg)["tasks"] if seg.is_file() else [
         {"index": None, "start_time": float(res.t[0]), "end_time": float(res.t[-1]), "complete": None}]
     p, R = res.T_world_cam[:, :3, 3], res.T_world_cam[:, :3, :3]
     roll = roll_rates(res.t, inputs.video_rotation, R) if inputs.video_rotation is not None else None
@@ -613,6 +645,8 @@ def run_fuse(imu_path: str | Path, poses_path: str | Path, out_path: str | Path,
     for p in (out_path, Path(quality_path) if quality_path else None):
         if p is not None and p.resolve() in (imu_path.resolve(), poses_path.resolve()):
             raise InputError(f"{p}: the output would overwrite an input; choose another path")
+        if p is not None:
+            io.check_can_write(p, "output")
     if method not in METHODS:
         raise InputError(f"--method: '{method}' is not one of {', '.join(METHODS)}")
     if rate_hz is not None and not rate_hz > 0:

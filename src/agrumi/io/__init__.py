@@ -7,7 +7,8 @@
 - ``stage_files``: the stage outputs (``tag_detection.pkl``, ``rig.json``,
   ``marker_poses.csv``, ``segments.json``);
 - ``umi_files``: UMI's replay buffer and dataset plan;
-- ``lerobot_files``: LeRobotDataset v3.0.
+- ``lerobot_files``: LeRobotDataset v3.0;
+- ``staging``: a stage's outputs all-or-nothing (a staging folder, then renames).
 
 Readers raise ``FormatError`` (an ``AgrumiError``) with one line naming the file,
 the field (or the line) and what was expected, and nothing else, whatever the
@@ -19,6 +20,9 @@ re-exported here: ``from agrumi.io import read_tum``.
 from __future__ import annotations
 
 from .files import (  # noqa: F401
+    check_can_write,
+    make_dirs,
+    remove_leftovers,
     atomic_path,
     read_csv,
     read_json,
@@ -64,6 +68,7 @@ from .stage_files import (  # noqa: F401
     read_marker_poses,
     read_rig_covariances,
     read_rig_json,
+    read_segments,
     read_tag_detection_pkl,
     write_marker_poses,
     write_rig_json,
@@ -93,4 +98,9 @@ from .lerobot_files import (  # noqa: F401
     lerobot_provenance,
     lerobot_states,
     write_lerobot,
+)
+from .staging import (  # noqa: F401
+    final_paths,
+    recover_outputs,
+    staged_outputs,
 )

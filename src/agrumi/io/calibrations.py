@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ..camera import FisheyeCamera, PinholeCamera
 from ..errors import FormatError
-from .files import _field, read_json, write_json
+from .files import _field, _number, _number_field, read_json, write_json
 
 
 # -- intrinsics ---------------------------------------------------------------------
@@ -22,15 +22,15 @@ def read_openicc_intrinsics(path: str | Path) -> FisheyeCamera:
     if kind != "FISHEYE":
         raise FormatError(f"{path}: field 'intrinsic_type' must be 'FISHEYE' (Kannala-Brandt), got {kind!r}")
     intr = _field(path, data, "intrinsics", dict)
-    f = _field(path, intr, "focal_length")
+    f = _number_field(path, intr, "focal_length", positive=True)
     return FisheyeCamera(
-        width=int(_field(path, data, "image_width")),
-        height=int(_field(path, data, "image_height")),
-        fx=float(f),
-        fy=float(f),
-        cx=float(_field(path, intr, "principal_pt_x")),
-        cy=float(_field(path, intr, "principal_pt_y")),
-        k=tuple(float(_field(path, intr, f"radial_distortion_{i}")) for i in range(1, 5)),
+        width=_number_field(path, data, "image_width", positive=True, integer=True),
+        height=_number_field(path, data, "image_height", positive=True, integer=True),
+        fx=f,
+        fy=f,
+        cx=_number_field(path, intr, "principal_pt_x"),
+        cy=_number_field(path, intr, "principal_pt_y"),
+        k=tuple(_number_field(path, intr, f"radial_distortion_{i}") for i in range(1, 5)),
     )
 
 
@@ -66,16 +66,16 @@ def read_pinhole_intrinsics(path: str | Path) -> PinholeCamera:
     if model != "pinhole-opencv":
         raise FormatError(f"{path}: field 'model' must be 'pinhole-opencv', got {model!r}")
     dist = _field(path, data, "distortion", list)
-    if len(dist) != 5 or not all(isinstance(d, (int, float)) for d in dist):
-        raise FormatError(f"{path}: field 'distortion' must be 5 numbers [k1, k2, p1, p2, k3], got {dist!r}")
+    if len(dist) != 5:
+        raise FormatError(f"{path}: field 'distortion' must be 5 numbers [k1, k2, p1, p2, k3], got {len(dist)} values")
     return PinholeCamera(
-        width=int(_field(path, data, "image_width")),
-        height=int(_field(path, data, "image_height")),
-        fx=float(_field(path, data, "fx")),
-        fy=float(_field(path, data, "fy")),
-        cx=float(_field(path, data, "cx")),
-        cy=float(_field(path, data, "cy")),
-        dist=tuple(float(d) for d in dist),
+        width=_number_field(path, data, "image_width", positive=True, integer=True),
+        height=_number_field(path, data, "image_height", positive=True, integer=True),
+        fx=_number_field(path, data, "fx", positive=True),
+        fy=_number_field(path, data, "fy", positive=True),
+        cx=_number_field(path, data, "cx"),
+        cy=_number_field(path, data, "cy"),
+        dist=tuple(_number(path, f"field 'distortion' [{i}]", d) for i, d in enumerate(dist)),
     )
 
 

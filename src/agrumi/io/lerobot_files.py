@@ -13,7 +13,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from ..errors import FormatError
-from .files import _umask, write_text
+from .files import _umask, owner_tag, write_text
 
 
 # -- LeRobotDataset v3.0 ------------------------------------------------------------------
@@ -145,7 +145,7 @@ def write_lerobot(out: str | Path, episodes: list, frames: Iterable[tuple[int, n
     out = Path(out)
     check_lerobot_target(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.{owner_tag()}.", suffix=".tmp", dir=out.parent))
     try:
         fps = int(round(1.0 / float(np.median(np.diff(episodes[0].t)))))
         tasks = sorted({e.session.config.task for e in episodes})
@@ -278,7 +278,7 @@ def _replace_dir(new: Path, target: Path) -> None:
     and deleted only after the rename."""
     old = None
     if target.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=target.parent))
+        old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.{owner_tag()}.", dir=target.parent))
         old.rmdir()
         target.rename(old)
     new.rename(target)

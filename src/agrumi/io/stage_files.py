@@ -1,17 +1,19 @@
 """The stage outputs agrumi writes and reads back: UMI's ``tag_detection.pkl``,
-``rig.json``, ``marker_poses.csv``.
+``rig.json``, ``marker_poses.csv``, ``segments.json``.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..errors import FormatError
-from .files import _csv_rows, atomic_path, read_json, write_json
+from .files import _csv_rows, _field, _is_float, _number, _printable, _read_text, _show, atomic_path, read_json, write_json
+from .trajectories import QUAT_NORM_TOL
 
 
 # -- UMI's tag_detection.pkl -----------------------------------------------------------
@@ -32,20 +34,77 @@ def write_tag_detection_pkl(path: str | Path, frames: list[dict]) -> None:
         pickle.dump(clean, fh)
 
 
+#: the only globals a tag_detection.pkl needs: numpy's arrays, dtypes and scalars
+#: (numpy 1 and 2 spellings, pickle protocols 2 to 5)
+_PKL_GLOBALS = {("numpy", "ndarray"), ("numpy", "dtype"), ("_codecs", "encode")} | {
+    (m, n) for m in ("numpy.core.multiarray", "numpy._core.multiarray") for n in ("_reconstruct", "scalar")} | {
+    (m, "_frombuffer") for m in ("numpy.core.numeric", "numpy._core.numeric")}
+
+
 def read_tag_detection_pkl(path: str | Path) -> list[dict]:
+    """UMI's tag detection list (``write_tag_detection_pkl``). The unpickler loads
+    numpy arrays and plain values only: a pickle naming any other class or
+    function is an error, not code run."""
     import pickle
+
+    class _Unpickler(pickle.Unpickler):
+        def find_class(self, module: str, name: str):
+            if (module, name) not in _PKL_GLOBALS:
+                raise pickle.UnpicklingError(f"global '{module}.{name}' is not allowed")
+            return super().find_class(module, name)
 
     path = Path(path)
     try:
         with open(path, "rb") as fh:
-            data = pickle.load(fh)
+            data = _Unpickler(fh).load()
     except FileNotFoundError:
         raise FormatError(f"{path}: file not found") from None
-    except (pickle.UnpicklingError, EOFError) as e:
-        raise FormatError(f"{path}: not a pickle ({e})") from None
-    if not isinstance(data, list) or (data and not {"frame_idx", "time", "tag_dict"} <= set(data[0])):
-        raise FormatError(f"{path}: expected UMI's tag detection list of {{frame_idx, time, tag_dict}}")
+    except Exception as e:  # noqa: BLE001 -- broken bytes make pickle raise about anything (EOFError, KeyError, MemoryError, ...)
+        raise FormatError(f"{path}: not a tag detection pickle ({e.__class__.__name__}: {_show(str(e))})") from None
+    if not isinstance(data, list):
+        raise FormatError(f"{path}: expected UMI's tag detection list of {{frame_idx, time, tag_dict}}, got {type(data).__name__}")
+    arrays = [a for i, f in enumerate(data) for a in _detection_arrays(path, i, f)]
+    if arrays and not np.isfinite(np.concatenate(arrays, axis=None)).all():  # one pass: an hour is 10^6 arrays
+        for i, f in enumerate(data):
+            for a in _detection_arrays(path, i, f, finite=True):
+                pass
     return data
+
+
+_TAG_ARRAYS = (("rvec", 3), ("tvec", 3), ("corners", 8))
+
+
+def _detection_arrays(path: Path, i: int, f: Any, finite: bool = False) -> list[np.ndarray]:
+    """The pose arrays of one frame of a tag_detection.pkl, checked for what its
+    readers index (and, with ``finite``, for NaN and inf)."""
+    if not isinstance(f, dict) or "frame_idx" not in f or "time" not in f or "tag_dict" not in f:
+        raise FormatError(f"{path}: frame {i}: expected a dict with frame_idx, time and tag_dict, got {_show(f)}")
+    if type(f["frame_idx"]) is not int:
+        _number(path, f"frame {i}: frame_idx", _plain(f["frame_idx"]), integer=True)
+    if not (type(f["time"]) is float and math.isfinite(f["time"])):
+        _number(path, f"frame {i}: time", _plain(f["time"]))
+    if not isinstance(f["tag_dict"], dict):
+        raise FormatError(f"{path}: frame {i}: tag_dict is {_show(f['tag_dict'])}, expected a dict of tag id to pose")
+    out = []
+    for tid, tag in f["tag_dict"].items():
+        if not isinstance(tag, dict):
+            raise FormatError(f"{path}: frame {i}: tag {_show(tid)} is {_show(tag)}, expected a dict of rvec, tvec, corners")
+        for key, size in _TAG_ARRAYS:
+            a = tag.get(key)
+            if not (type(a) is np.ndarray and a.dtype.kind in "fiu" and a.size == size):  # else the slow way, as a list may be
+                try:
+                    a = np.asarray(a, dtype=float)
+                except (TypeError, ValueError, OverflowError):
+                    a = np.zeros(0)
+            if a.size != size or (finite and not np.isfinite(a).all()):
+                raise FormatError(f"{path}: frame {i}: tag {_show(tid)}: {key} must be {size} finite numbers")
+            out.append(a)
+    return out
+
+
+def _plain(v: Any) -> Any:
+    """A numpy scalar as the Python number it holds (UMI's pickles have both)."""
+    return v.item() if isinstance(v, np.generic) else v
 
 
 # -- rig.json --------------------------------------------------------------------------
@@ -85,13 +144,17 @@ def read_rig_json(path: str | Path) -> dict[str, tuple[np.ndarray, float | None]
         raise FormatError(f"{path}: field 'cameras' must be a non-empty mapping of camera name to pose")
     out = {}
     for name, c in cams.items():
-        T = np.asarray(c.get("T_world_cam") if isinstance(c, dict) else None, dtype=float) if isinstance(c, dict) else np.zeros(0)
-        if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
-            raise FormatError(f"{path}: cameras.{name}.T_world_cam must be a 4x4 rigid transform")
+        try:  # ragged rows, strings or a 400-digit number are no matrix
+            T = np.asarray(c.get("T_world_cam"), dtype=float) if isinstance(c, dict) else np.zeros(0)
+        except (TypeError, ValueError, OverflowError):
+            T = np.zeros(0)
+        if (T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1])
+                or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)):
+            raise FormatError(f"{path}: cameras.{_printable(name)}.T_world_cam must be a 4x4 rigid transform (rows of 4 finite numbers)")
         off = c.get("clock_offset")
-        if off is not None and not isinstance(off, (int, float)):
-            raise FormatError(f"{path}: cameras.{name}.clock_offset must be a number of seconds or null")
-        out[name] = (T, None if off is None else float(off))
+        if off is not None:
+            off = _number(path, f"cameras.{_printable(name)}.clock_offset", off)
+        out[name] = (T, off)
     return out
 
 
@@ -110,10 +173,10 @@ def read_rig_covariances(path: str | Path) -> dict[str, np.ndarray | None]:
             continue
         try:
             cov = np.asarray(cov, dtype=float)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             cov = np.zeros(0)
         if cov.shape != (6, 6) or not np.all(np.isfinite(cov)) or not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-12):
-            raise FormatError(f"{path}: cameras.{name}.cov_6x6 must be a symmetric 6x6 matrix of numbers or null")
+            raise FormatError(f"{path}: cameras.{_printable(name)}.cov_6x6 must be a symmetric 6x6 matrix of numbers or null")
         out[name] = cov
     return out
 
@@ -158,11 +221,7 @@ def read_marker_poses(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
     the ``alt_*`` columns (NaN in a file written before them)."""
     path = Path(path)
     expected = f"the marker_poses header ({', '.join(MARKER_POSE_COLUMNS[:13])}, cov_00..cov_55, alt_x..alt_qw)"
-    try:
-        with open(path, newline="") as fh:
-            first = fh.readline().strip().split(",")
-    except (FileNotFoundError, UnicodeDecodeError):
-        first = []
+    first = _read_text(path).split("\n", 1)[0].strip().split(",")
     if first == _MARKER_POSE_COLUMNS_V1:
         rows = [(k, r + ["nan"] * 7) for k, r in _csv_rows(path, _MARKER_POSE_COLUMNS_V1, expected)]
     else:
@@ -170,9 +229,12 @@ def read_marker_poses(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
     out: dict[str, list] = {}
     for k, r in rows:
         try:
-            out.setdefault(r[0], []).append([float(v) for v in r[1:]])
+            vals = [float(v) for v in r[1:]]
         except ValueError:
-            raise FormatError(f"{path}: line {k}: non-numeric field") from None
+            bad = next(n for n, v in zip(MARKER_POSE_COLUMNS[1:], r[1:]) if not _is_float(v))
+            raise FormatError(f"{path}: line {k}: field '{bad}' is not a number") from None
+        _check_marker_pose(path, k, vals)
+        out.setdefault(r[0], []).append(vals)
     res = {}
     for cam, vals in out.items():
         a = np.array(vals)
@@ -184,3 +246,92 @@ def read_marker_poses(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
             d[name] = a[:, 48 + i]
         res[cam] = d
     return res
+
+
+_MP = {n: i - 1 for i, n in enumerate(MARKER_POSE_COLUMNS)}  # index in a row's numbers (after camera)
+
+
+def _check_marker_pose(path: Path, line: int, v: list[float]) -> None:
+    """What the readers of marker_poses.csv rely on: integral frame and marker
+    count, a finite time, an ambiguity flag of 0 or 1, and a pose (and its
+    alternative) either absent (x NaN) or finite with a unit quaternion."""
+    def fail(name: str, expected: str) -> None:
+        raise FormatError(f"{path}: line {line}: field '{name}' is {_show(v[_MP[name]])}, expected {expected}")
+
+    for name in ("frame", "n_markers"):
+        x = v[_MP[name]]
+        if not (np.isfinite(x) and x >= 0 and float(x).is_integer()):
+            fail(name, "a non-negative integer")
+    if not np.isfinite(v[_MP["t"]]):
+        fail("t", "a finite number")
+    if v[_MP["ambiguous"]] not in (0.0, 1.0):
+        fail("ambiguous", "0 or 1")
+    for p in ("", "alt_"):
+        pose = np.array(v[_MP[p + "x"]:_MP[p + "qw"] + 1])
+        if np.isnan(pose[0]):
+            continue  # no pose in this frame (no alternative)
+        bad = np.flatnonzero(~np.isfinite(pose))
+        if len(bad):
+            fail(f"{p}{'x y z qx qy qz qw'.split()[bad[0]]}", "a finite number")
+        n = float(np.linalg.norm(pose[3:]))
+        if not abs(n - 1) <= QUAT_NORM_TOL:
+            raise FormatError(f"{path}: line {line}: quaternion ({p}qx,{p}qy,{p}qz,{p}qw) has norm {n:.6g}, expected 1")
+
+
+# -- segments.json ---------------------------------------------------------------------
+def read_segments(path: str | Path) -> dict:
+    """A segments.json as ``agrumi segment`` writes it (docs/session-format.md),
+    checked: ``fps`` a positive number and ``tasks`` a list of tasks, each with
+    an integer ``index`` (unique), ``start_frame`` <= ``end_frame``,
+    ``start_time`` <= ``end_time`` (finite s), a boolean ``complete`` and, when
+    given, ``end_inferred`` a boolean, the grasp and release times (s) and
+    frames null or numbers, ``quality`` a mapping. Frames and the index come
+    back as int, times as float; the other fields as they are."""
+    path = Path(path)
+    data = read_json(path)
+    if not isinstance(data, dict):
+        raise FormatError(f"{path}: expected a mapping with 'fps' and 'tasks' at the top level, got {_show(data)}")
+    data["fps"] = _number(path, "field 'fps'", _field(path, data, "fps", None), positive=True)
+    tasks = _field(path, data, "tasks", list)
+    seen: dict[int, int] = {}
+    for i, task in enumerate(tasks):
+        if not isinstance(task, dict):
+            raise FormatError(f"{path}: field 'tasks[{i}]' is {_show(task)}, expected a mapping of the task's fields")
+
+        def field(key: str, kind: str, optional: bool = False) -> Any:
+            where = f"field 'tasks[{i}].{key}'"
+            if key not in task:
+                if optional:
+                    return None
+                raise FormatError(f"{path}: {where} is missing")
+            v = task[key]
+            if v is None and optional:
+                return None
+            if kind == "bool":
+                if not isinstance(v, bool):
+                    raise FormatError(f"{path}: {where} is {_show(v)}, expected true or false")
+                return v
+            v = _number(path, where, v, integer=kind == "int")
+            if kind == "int" and v < 0:
+                raise FormatError(f"{path}: {where} is {v}, expected a non-negative integer")
+            task[key] = v
+            return v
+
+        k = field("index", "int")
+        if k in seen:
+            raise FormatError(f"{path}: field 'tasks[{i}].index' is {k}, the index of tasks[{seen[k]}] too; expected unique indices")
+        seen[k] = i
+        a, b = field("start_frame", "int"), field("end_frame", "int")
+        if b < a:
+            raise FormatError(f"{path}: field 'tasks[{i}].end_frame' is {b}, expected at least start_frame {a}")
+        a, b = field("start_time", "float"), field("end_time", "float")
+        if b < a:
+            raise FormatError(f"{path}: field 'tasks[{i}].end_time' is {b}, expected at least start_time {a}")
+        field("complete", "bool")
+        field("end_inferred", "bool", optional=True)
+        for event in ("grasp", "release"):
+            field(f"{event}_time", "float", optional=True)
+            field(f"{event}_frame", "int", optional=True)
+        if task.get("quality") is not None and not isinstance(task["quality"], dict):
+            raise FormatError(f"{path}: field 'tasks[{i}].quality' is {_show(task['quality'])}, expected a mapping")
+    return data

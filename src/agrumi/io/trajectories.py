@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FormatError
-from .files import _csv_rows, _numeric_table, _read_text, write_text
+from .files import _csv_rows, _is_float, _numeric_table, _one_line, _printable, _read_text, _show, write_text
 
 
 # -- trajectories ---------------------------------------------------------------------
@@ -24,7 +24,8 @@ def write_tum(path: str | Path, t_s: np.ndarray, xyz: np.ndarray, quat_xyzw: np.
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t (N,), xyz (N,3), quat_xyzw (N,4)) of a TUM file; '#' lines are comments."""
     path = Path(path)
-    a, _ = _parse_tum(path, _read_text(path))
+    a, lines = _parse_tum(path, _read_text(path))
+    check_unit_quaternions(path, a[:, 4:8], lines)
     return a[:, 0], a[:, 1:4], a[:, 4:8]
 
 
@@ -45,7 +46,17 @@ def _parse_tum(path: Path, text: str) -> tuple[np.ndarray, np.ndarray]:
         lines.append(i)
     if not rows:
         raise FormatError(f"{path}: no poses")
-    return np.array(rows), np.array(lines)
+    a, lines = np.array(rows), np.array(lines)
+    _check_finite(path, a[:, :4], lines, ["t", "x", "y", "z"])
+    return a, lines
+
+
+def _check_finite(path: Path, a: np.ndarray, lines: np.ndarray, names: list[str]) -> None:
+    """An error naming the line and field of the first NaN or inf in ``a`` (rows of ``lines``)."""
+    bad = ~np.isfinite(a)
+    if bad.any():
+        k, j = np.argwhere(bad)[0]
+        raise FormatError(f"{path}: line {lines[k]}: {names[j]} is {_show(a[k, j])}, expected a finite number")
 
 
 #: UMI's ORB-SLAM3 trajectory header (scripts_slam_pipeline reads it with pandas)
@@ -76,8 +87,11 @@ def read_umi_camera_trajectory(path: str | Path) -> dict[str, np.ndarray]:
         try:
             vals.append([float(v) if i not in flags else v.lower() == "true" for i, v in enumerate(r)])
         except ValueError:
-            raise FormatError(f"{path}: line {k}: non-numeric field") from None
+            bad = next(n for i, (n, v) in enumerate(zip(UMI_TRAJECTORY_COLUMNS, r)) if i not in flags and not _is_float(v))
+            raise FormatError(f"{path}: line {k}: field '{bad}' is not a number") from None
     a = np.array(vals, float).reshape(-1, len(UMI_TRAJECTORY_COLUMNS))
+    # UMI writes 0 in a lost row's pose, never NaN: a NaN or inf is a broken file
+    _check_finite(path, a, np.arange(len(a)) + 2, UMI_TRAJECTORY_COLUMNS)
     return {name: a[:, i].astype(bool) if i in flags else a[:, i] for i, name in enumerate(UMI_TRAJECTORY_COLUMNS)}
 
 
@@ -89,7 +103,7 @@ def read_euroc_groundtruth(path: str | Path) -> tuple[np.ndarray, np.ndarray, np
     """EuRoC's ground-truth CSV (``#timestamp [ns], p_RS_R_x [m], p_RS_R_y,
     p_RS_R_z, q_RS_w, q_RS_x, q_RS_y, q_RS_z, ...``): (t s, xyz, quat xyzw)."""
     path = Path(path)
-    t, rows = [], []
+    t, rows, lines = [], [], []
     for i, line in enumerate(_read_text(path).splitlines(), 1):
         s = line.strip()
         if not s or s.startswith("#"):
@@ -102,10 +116,15 @@ def read_euroc_groundtruth(path: str | Path) -> tuple[np.ndarray, np.ndarray, np
             rows.append([float(x) for x in parts[1:8]])
         except ValueError:
             raise FormatError(f"{path}: line {i}: not a number in {s[:80]!r} (the timestamp must be integer nanoseconds)") from None
+        if not -2**63 <= t[-1] < 2**63:
+            raise FormatError(f"{path}: line {i}: timestamp {_show(t[-1])} ns is out of range (int64 nanoseconds)")
+        lines.append(i)
     if not rows:
         raise FormatError(f"{path}: no poses")
-    a = np.array(rows)
+    a, lines = np.array(rows), np.array(lines)
+    _check_finite(path, a[:, :3], lines, ["p_RS_R_x", "p_RS_R_y", "p_RS_R_z"])
     q = a[:, [4, 5, 6, 3]]  # wxyz -> xyzw
+    check_unit_quaternions(path, q, lines)
     return np.array(t, dtype=np.int64) * 1e-9, a[:, 0:3], q
 
 
@@ -132,13 +151,14 @@ def read_motive_csv(path: str | Path, body: str | None = None) -> MotiveTake:
     and ``Frame,Time (Seconds),X,Y,Z,W,X,Y,Z,...``. Frames where the rigid
     body was not tracked (empty cells) are left out."""
     import csv
+    import io
 
     path = Path(path)
+    reader = csv.reader(io.StringIO(_read_text(path).removeprefix("\ufeff"), newline=""))  # Motive writes a BOM
     try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:
-            rows = list(csv.reader(fh))
-    except FileNotFoundError:
-        raise FormatError(f"{path}: file not found") from None
+        rows = list(reader)
+    except csv.Error as e:
+        raise FormatError(f"{path}: line {reader.line_num}: not CSV ({_one_line(e)})") from None
     if not rows or not rows[0] or rows[0][0] != "Format Version":
         raise FormatError(f"{path}: line 1: expected Motive's header 'Format Version,...'")
     head = rows[0]
@@ -167,26 +187,27 @@ def read_motive_csv(path: str | Path, body: str | None = None) -> MotiveTake:
     types, names, kinds = label_row("Type"), label_row("Name"), labels[-1]
     if not types:  # older exports leave the row label out: the row that holds "Rigid Body"
         types = next(([c.strip() for c in r] for r in labels if "Rigid Body" in r), [])
-        names = labels[labels.index(next(r for r in labels if "Rigid Body" in r)) + 1] if types else []
+        k = labels.index(next(r for r in labels if "Rigid Body" in r)) + 1 if types else len(labels)
+        names = labels[k] if k < len(labels) else []
     cols = rows[start]
     bodies = sorted({names[i] for i in range(len(types)) if types[i] == "Rigid Body" and i < len(names)})
     if not bodies:
         raise FormatError(f"{path}: no 'Rigid Body' columns (export the rigid bodies, with quaternions)")
     if body is None:
         if len(bodies) > 1:
-            raise FormatError(f"{path}: {len(bodies)} rigid bodies ({', '.join(bodies)}); choose one")
+            raise FormatError(f"{path}: {len(bodies)} rigid bodies ({', '.join(map(_printable, bodies))}); choose one")
         body = bodies[0]
     elif body not in bodies:
-        raise FormatError(f"{path}: no rigid body {body!r}; the file has {', '.join(bodies)}")
+        raise FormatError(f"{path}: no rigid body {body!r}; the file has {', '.join(map(_printable, bodies))}")
 
     def col(kind: str, axis: str) -> int:
-        for i in range(len(cols)):
-            if i < len(types) and types[i] == "Rigid Body" and names[i] == body and kinds[i].strip() == kind and cols[i].strip() == axis:
+        for i in range(min(len(cols), len(types), len(names), len(kinds))):  # label rows may be short
+            if types[i] == "Rigid Body" and names[i] == body and kinds[i].strip() == kind and cols[i].strip() == axis:
                 return i
         raise FormatError(f"{path}: rigid body {body!r} has no {kind} {axis} column")
 
     idx = [col("Position", a) for a in "XYZ"] + [col("Rotation", a) for a in "XYZW"]
-    t, vals = [], []
+    t, vals, lines = [], [], []
     for k, r in enumerate(rows[start + 1:], start=start + 2):
         if not r or not "".join(r).strip():
             continue
@@ -198,10 +219,12 @@ def read_motive_csv(path: str | Path, body: str | None = None) -> MotiveTake:
             vals.append([float(c) for c in cells])
         except (ValueError, IndexError):
             raise FormatError(f"{path}: line {k}: not a number in the time or {body!r}'s pose") from None
+        lines.append(k)
     if not vals:
         raise FormatError(f"{path}: rigid body {body!r} is never tracked")
-    a = np.array(vals)
-    q = check_unit_quaternions(path, a[:, 3:7], start + 2)
+    a, lines = np.array(vals), np.array(lines)
+    _check_finite(path, np.column_stack([t, a[:, :3]]), lines, ["Time (Seconds)", "Position X", "Position Y", "Position Z"])
+    q = check_unit_quaternions(path, a[:, 3:7], lines)
     return MotiveTake(np.array(t), a[:, 0:3] * _MOTIVE_UNITS[units], q, body, rate, header.get("Capture Start Time", ""), header)
 
 
@@ -221,6 +244,7 @@ def read_trajectory(path: str | Path, fmt: str = "tum", body: str | None = None)
         if not ok.any():
             raise FormatError(f"{path}: every row is lost")
         q = np.stack([d["q_x"], d["q_y"], d["q_z"], d["q_w"]], axis=1)[ok]
+        check_unit_quaternions(Path(path), q, np.flatnonzero(ok) + 2)  # line 1 is the header
         return d["timestamp"][ok], np.stack([d["x"], d["y"], d["z"]], axis=1)[ok], q
     raise FormatError(f"{path}: format '{fmt}' is not one of {', '.join(TRAJECTORY_FORMATS)}")
 
@@ -263,11 +287,11 @@ def read_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray
             break
     else:
         raise FormatError(f"{path}: line 1: expected the header {','.join(POSE_CSV_COLUMNS)}, optionally followed by "
-                          f"{','.join(POSE_STD_COLUMNS)} or the 21 columns cov_00..cov_55 (i <= j); got {first}")
+                          f"{','.join(POSE_STD_COLUMNS)} or the 21 columns cov_00..cov_55 (i <= j); got {_show(first)}")
     rows = _csv_rows(path, header, "")
     if not rows:
         raise FormatError(f"{path}: no poses")
-    a = _numeric_table(path, header, rows)
+    a = _numeric_table(path, header, rows, finite=True)
     q = check_unit_quaternions(path, a[:, 4:8], 2)
     cov = None
     if extra is POSE_STD_COLUMNS:
@@ -279,7 +303,21 @@ def read_pose_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray
         cov[:, iu[0], iu[1]] = a[:, 8:29]
         cov[:, iu[1], iu[0]] = a[:, 8:29]
     if cov is not None:
-        ok = np.all(np.linalg.eigvalsh(cov) > 0, axis=1)
+        try:
+            ok = np.all(np.linalg.eigvalsh(cov) > 0, axis=1)
+        except np.linalg.LinAlgError:  # finite entries whose products overflow
+            ok = _posdef_one_by_one(cov)
         if not ok.all():
             raise FormatError(f"{path}: line {2 + int(np.flatnonzero(~ok)[0])}: the pose covariance is not positive definite")
     return a[:, 0], a[:, 1:4], q, cov
+
+
+def _posdef_one_by_one(cov: np.ndarray) -> np.ndarray:
+    """Which covariances are positive definite, each on its own (eigvalsh failed on the stack)."""
+    out = np.zeros(len(cov), bool)
+    for k, c in enumerate(cov):
+        try:
+            out[k] = bool(np.all(np.linalg.eigvalsh(c) > 0))
+        except np.linalg.LinAlgError:
+            pass
+    return out
