@@ -6,38 +6,16 @@ import numpy as np
 import pytest
 import yaml
 
-from agrumi.camera import UMI_GOPRO_2_7K, PinholeCamera
 from agrumi.config import load_session, validate_config
 from agrumi.errors import ConfigError
-from agrumi.io import write_openicc_intrinsics, write_pinhole_intrinsics
 from agrumi.imu import UMI_GOPRO_T_IMU_CAM
 
-IDENTITY = {"translation": [0.0, 0.0, 0.0], "rotation_xyzw": [0.0, 0.0, 0.0, 1.0]}
+from builders import minimal_session_config
 
 
 def make_session(root, **overrides) -> dict:
     """A minimal valid session folder (placeholder media files, real calibrations)."""
-    for f in ("onboard/video.mp4", "onboard/imu_data.json", "external/cam0.mp4", "external/cam1.mp4"):
-        (root / f).parent.mkdir(parents=True, exist_ok=True)
-        (root / f).write_bytes(b"")
-    write_openicc_intrinsics(root / "calibration/gopro.json", UMI_GOPRO_2_7K, 59.94)
-    for c in ("cam0", "cam1"):
-        write_pinhole_intrinsics(root / f"calibration/{c}.json", PinholeCamera(1280, 720, 700, 700, 640, 360))
-    cfg = {
-        "format_version": 1,
-        "onboard": {
-            "video": "onboard/video.mp4",
-            "intrinsics": "calibration/gopro.json",
-            "imu": {"source": "json", "path": "onboard/imu_data.json", "T_imu_cam": {"matrix": UMI_GOPRO_T_IMU_CAM.tolist()}},
-        },
-        "gripper": {"body_markers": [{"id": 2, "size_m": 0.06, "group": "cube", "T_cam_marker": IDENTITY}], "tcp_offset_m": [0, 0.04, 0.17]},
-        "storage_marker": {"id": 12, "size_m": 0.16},
-        "external_cameras": {
-            c: {"video": f"external/{c}.mp4", "intrinsics": f"calibration/{c}.json", "tag": {"id": i, "size_m": 0.2, "T_tag_cam": IDENTITY}}
-            for i, c in enumerate(("cam0", "cam1"))
-        },
-        "thresholds": {"max_gripper_width_m": 0.086, "max_fruit_size_m": 0.075, "storage_leave_distance_m": 0.6},
-    }
+    cfg = minimal_session_config(root)
     for path, value in overrides.items():
         node = cfg
         keys = path.split(".")

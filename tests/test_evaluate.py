@@ -9,6 +9,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
+from builders import write_motive_take
+
 from agrumi.cli import app
 from agrumi.errors import AgrumiError, FormatError
 from agrumi.evaluate import Trajectory, compare, run_ape, run_evaluate, summary
@@ -203,16 +205,7 @@ def test_euroc_and_motive_readers(tmp_path):
     with pytest.raises(FormatError, match="line 5: not a number"):
         read_euroc_groundtruth(tmp_path / "bad.csv")
 
-    head = ("Format Version,1.23,Take Name,pick,Capture Frame Rate,120.000000,Export Frame Rate,100.000000,"
-            "Capture Start Time,2026-06-01 09.00.00.000 AM,Rotation Type,Quaternion,Length Units,Millimeters,Coordinate Space,Global")
-    rows = [head, "", ",Type,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body",
-            ",Name,gripper,gripper,gripper,gripper,gripper,gripper,gripper,gripper",
-            ",ID,1,1,1,1,1,1,1,1",
-            ",,Rotation,Rotation,Rotation,Rotation,Position,Position,Position,Mean Marker Error",
-            "Frame,Time (Seconds),X,Y,Z,W,X,Y,Z,"]
-    for k, (tt, (x, y, z), (qx, qy, qz, qw)) in enumerate(zip(t, p * 1000, q)):
-        rows.append(f"{k},{tt:.6f},{qx},{qy},{qz},{qw},{x},{y},{z},0.0002" if k != 7 else f"{k},{tt:.6f},,,,,,,,")
-    (tmp_path / "take.csv").write_text("\n".join(rows) + "\n")
+    write_motive_take(tmp_path / "take.csv", t, p, q, untracked=7)
     m = read_motive_csv(tmp_path / "take.csv")
     keep = np.arange(len(t)) != 7  # frame 7 was not tracked
     assert m.body == "gripper" and m.frame_rate_hz == 100.0 and m.start_time.startswith("2026-06-01")
@@ -220,7 +213,8 @@ def test_euroc_and_motive_readers(tmp_path):
     assert np.allclose(read_trajectory(tmp_path / "take.csv", "motive")[1], p[keep])
     with pytest.raises(FormatError, match="no rigid body 'cube'; the file has gripper"):
         read_motive_csv(tmp_path / "take.csv", "cube")
-    (tmp_path / "euler.csv").write_text("\n".join([head.replace("Quaternion", "XYZ")] + rows[1:]) + "\n")
+    rows = (tmp_path / "take.csv").read_text().splitlines()
+    (tmp_path / "euler.csv").write_text("\n".join([rows[0].replace("Quaternion", "XYZ")] + rows[1:]) + "\n")
     with pytest.raises(FormatError, match="'Rotation Type' is 'XYZ'"):
         read_motive_csv(tmp_path / "euler.csv")
 

@@ -30,7 +30,7 @@ from agrumi import io
 from agrumi.camera import UMI_GOPRO_2_7K, PinholeCamera
 from agrumi.config import load_session
 from agrumi.errors import AgrumiError
-from agrumi.imu import UMI_GOPRO_T_IMU_CAM, ImuData, ImuStream
+from agrumi.imu import ImuData, ImuStream
 
 EXAMPLES = int(os.environ.get("AGRUMI_FUZZ_EXAMPLES") or 0)
 
@@ -84,33 +84,13 @@ class Case:
         self.valid = self.path.read_bytes()
 
 
-IDENTITY = {"translation": [0.0, 0.0, 0.0], "rotation_xyzw": [0.0, 0.0, 0.0, 1.0]}
+from builders import minimal_session_config, write_motive_take  # noqa: E402
 
 
 def _session(root: Path) -> Case:
-    """A minimal valid session (as tests/test_config.py builds it)."""
-    for f in ("onboard/video.mp4", "onboard/imu_data.json", "external/cam0.mp4", "external/cam1.mp4"):
-        (root / f).parent.mkdir(parents=True, exist_ok=True)
-        (root / f).write_bytes(b"")
-    io.write_openicc_intrinsics(root / "calibration/gopro.json", UMI_GOPRO_2_7K, 59.94)
-    for c in ("cam0", "cam1"):
-        io.write_pinhole_intrinsics(root / f"calibration/{c}.json", PinholeCamera(1280, 720, 700, 700, 640, 360))
-    cfg = {
-        "format_version": 1,
-        "onboard": {
-            "video": "onboard/video.mp4",
-            "intrinsics": "calibration/gopro.json",
-            "imu": {"source": "json", "path": "onboard/imu_data.json", "T_imu_cam": {"matrix": UMI_GOPRO_T_IMU_CAM.tolist()}},
-        },
-        "gripper": {"body_markers": [{"id": 2, "size_m": 0.06, "group": "cube", "T_cam_marker": IDENTITY}], "tcp_offset_m": [0, 0.04, 0.17]},
-        "storage_marker": {"id": 12, "size_m": 0.16},
-        "external_cameras": {
-            c: {"video": f"external/{c}.mp4", "intrinsics": f"calibration/{c}.json", "tag": {"id": i, "size_m": 0.2, "T_tag_cam": IDENTITY}}
-            for i, c in enumerate(("cam0", "cam1"))
-        },
-        "thresholds": {"max_gripper_width_m": 0.086, "max_fruit_size_m": 0.075, "storage_leave_distance_m": 0.6},
-        "segmentation": {"release_fraction": 0.5},
-    }
+    """A minimal valid session (tests/builders.py)."""
+    cfg = minimal_session_config(root)
+    cfg["segmentation"] = {"release_fraction": 0.5}
     (root / "session.yaml").write_text(yaml.safe_dump(cfg))
     load_session(root)  # valid to start with
     return Case(root / "session.yaml", [load_session], root, cfg, lambda o: yaml.safe_dump(o).encode())
@@ -151,16 +131,7 @@ def _cases(root: Path) -> dict[str, Case]:
               for tt, (x, y, z), (qx, qy, qz, qw) in zip(t, xyz, q)]
     (root / "gt.csv").write_text("\n".join(lines) + "\n")
     cases["euroc"] = Case(root / "gt.csv", [io.read_euroc_groundtruth, lambda p: io.read_trajectory(p, "euroc")], root / "gt.csv")
-    head = ("Format Version,1.23,Take Name,pick,Capture Frame Rate,120.000000,Export Frame Rate,100.000000,"
-            "Capture Start Time,2026-06-01 09.00.00.000 AM,Rotation Type,Quaternion,Length Units,Millimeters,Coordinate Space,Global")
-    rows = [head, "", ",Type,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body",
-            ",Name,gripper,gripper,gripper,gripper,gripper,gripper,gripper,gripper",
-            ",ID,1,1,1,1,1,1,1,1",
-            ",,Rotation,Rotation,Rotation,Rotation,Position,Position,Position,Mean Marker Error",
-            "Frame,Time (Seconds),X,Y,Z,W,X,Y,Z,"]
-    for k, (tt, (x, y, z), (qx, qy, qz, qw)) in enumerate(zip(t, xyz * 1000, q)):
-        rows.append(f"{k},{tt:.6f},{qx},{qy},{qz},{qw},{x},{y},{z},0.0002" if k != 3 else f"{k},{tt:.6f},,,,,,,,")
-    (root / "take.csv").write_text("\n".join(rows) + "\n")
+    write_motive_take(root / "take.csv", t, xyz, q, untracked=3)
     # the poses, not frame_rate_hz: NaN there says the header gives no rate
     motive = lambda p: dataclasses.astuple(io.read_motive_csv(p))[:3]  # noqa: E731
     cases["motive"] = Case(root / "take.csv", [motive, lambda p: io.read_trajectory(p, "motive")], root / "take.csv")

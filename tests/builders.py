@@ -1,0 +1,58 @@
+"""Builders the tests share: a minimal valid session folder and an OptiTrack
+Motive take, written as a user's tools would write them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from agrumi.camera import UMI_GOPRO_2_7K, PinholeCamera
+from agrumi.imu import UMI_GOPRO_T_IMU_CAM
+from agrumi.io import write_openicc_intrinsics, write_pinhole_intrinsics
+
+IDENTITY = {"translation": [0.0, 0.0, 0.0], "rotation_xyzw": [0.0, 0.0, 0.0, 1.0]}
+
+
+def minimal_session_config(root: Path) -> dict:
+    """The files of a minimal valid session folder (placeholder media, real
+    calibrations) and its session.yaml as a dict, not yet written."""
+    for f in ("onboard/video.mp4", "onboard/imu_data.json", "external/cam0.mp4", "external/cam1.mp4"):
+        (root / f).parent.mkdir(parents=True, exist_ok=True)
+        (root / f).write_bytes(b"")
+    write_openicc_intrinsics(root / "calibration/gopro.json", UMI_GOPRO_2_7K, 59.94)
+    for c in ("cam0", "cam1"):
+        write_pinhole_intrinsics(root / f"calibration/{c}.json", PinholeCamera(1280, 720, 700, 700, 640, 360))
+    cfg = {
+        "format_version": 1,
+        "onboard": {
+            "video": "onboard/video.mp4",
+            "intrinsics": "calibration/gopro.json",
+            "imu": {"source": "json", "path": "onboard/imu_data.json", "T_imu_cam": {"matrix": UMI_GOPRO_T_IMU_CAM.tolist()}},
+        },
+        "gripper": {"body_markers": [{"id": 2, "size_m": 0.06, "group": "cube", "T_cam_marker": IDENTITY}], "tcp_offset_m": [0, 0.04, 0.17]},
+        "storage_marker": {"id": 12, "size_m": 0.16},
+        "external_cameras": {
+            c: {"video": f"external/{c}.mp4", "intrinsics": f"calibration/{c}.json", "tag": {"id": i, "size_m": 0.2, "T_tag_cam": IDENTITY}}
+            for i, c in enumerate(("cam0", "cam1"))
+        },
+        "thresholds": {"max_gripper_width_m": 0.086, "max_fruit_size_m": 0.075, "storage_leave_distance_m": 0.6},
+    }
+    return cfg
+
+
+MOTIVE_HEAD = ("Format Version,1.23,Take Name,pick,Capture Frame Rate,120.000000,Export Frame Rate,100.000000,"
+               "Capture Start Time,2026-06-01 09.00.00.000 AM,Rotation Type,Quaternion,Length Units,Millimeters,Coordinate Space,Global")
+
+
+def write_motive_take(path: Path, t: np.ndarray, xyz_m: np.ndarray, q_xyzw: np.ndarray, untracked: int) -> None:
+    """Motive's CSV export of one rigid body "gripper" (millimetres, quaternions),
+    frame ``untracked`` left empty as Motive writes a frame it lost."""
+    rows = [MOTIVE_HEAD, "", ",Type,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body",
+            ",Name,gripper,gripper,gripper,gripper,gripper,gripper,gripper,gripper",
+            ",ID,1,1,1,1,1,1,1,1",
+            ",,Rotation,Rotation,Rotation,Rotation,Position,Position,Position,Mean Marker Error",
+            "Frame,Time (Seconds),X,Y,Z,W,X,Y,Z,"]
+    for k, (tt, (x, y, z), (qx, qy, qz, qw)) in enumerate(zip(t, xyz_m * 1000, q_xyzw)):
+        rows.append(f"{k},{tt:.6f},{qx},{qy},{qz},{qw},{x},{y},{z},0.0002" if k != untracked else f"{k},{tt:.6f},,,,,,,,")
+    Path(path).write_text("\n".join(rows) + "\n")
