@@ -302,3 +302,48 @@ def test_track_with_nan_in_the_imu_is_one_line_naming_the_sample(quick_session, 
         line = _one_line(CliRunner().invoke(app, ["track", str(s), "--quiet"]))
         what = "value[1]" if stream == "GYRO" else "cts"
         assert f"{s / 'imu_nan.json'}: {'gyro' if stream == 'GYRO' else 'accel'}" in line and f"sample {k0}: {what} is NaN, expected a finite number" in line, line
+
+
+def test_broken_files_met_through_the_cli_are_one_line(quick_session, tmp_path):
+    """The readers' fixes where a user meets them: a ragged rig.json in
+    localize, a 0xFF byte in marker_poses.csv in track, a 400-digit fx in check,
+    a repeated IMU time in track (named by its place in the file)."""
+    import json
+
+    s = _copy_session(quick_session, tmp_path / "s")
+    # no records: files from an older agrumi, or edited by hand (with records a
+    # changed rig.json is first of all stale: tests/test_run.py)
+    shutil.rmtree(s / "output" / "records")
+    rig = s / "output" / "rig.json"
+    good_rig = rig.read_text()
+    d = json.loads(good_rig)
+    d["cameras"]["cam1"]["T_world_cam"][1] = [0.0, 1.0, 0.0]
+    rig.write_text(json.dumps(d))
+    line = _one_line(CliRunner().invoke(app, ["localize", str(s), "--quiet"]))
+    assert f"{rig}: " in line and "cameras.cam1.T_world_cam" in line, line
+    rig.write_text(good_rig)
+
+    mp = s / "output" / "marker_poses.csv"
+    data = bytearray(mp.read_bytes())
+    data[data.index(b"\n", data.index(b"\n") + 1) + 3] = 0xFF  # a byte of line 3
+    mp.write_bytes(bytes(data))
+    line = _one_line(CliRunner().invoke(app, ["track", str(s), "--quiet"]))
+    assert f"{mp}: line 3: " in line and "0xff" in line, line
+    shutil.copy(quick_session / "output" / "marker_poses.csv", mp)
+
+    cam = json.loads((quick_session / "calibration" / "cam0_intrinsics.json").read_text())
+    (s / "cam0_huge.json").write_text(json.dumps(cam).replace(f'"fx": {cam["fx"]}', '"fx": 1' + "0" * 400))
+    y = (s / "session.yaml").read_text()
+    (s / "session.yaml").write_text(y.replace("intrinsics: calibration/cam0_intrinsics.json", "intrinsics: cam0_huge.json"))
+    r = CliRunner().invoke(app, ["check", str(s), "--quiet"])
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    assert any(f"{s / 'cam0_huge.json'}: field 'fx'" in ln for ln in r.output.splitlines()), r.output
+    (s / "session.yaml").write_text(y)
+
+    imu = json.loads((quick_session / "onboard" / "imu_data.json").read_text())
+    g = imu["1"]["streams"]["GYRO"]["samples"]
+    g[25]["cts"] = g[20]["cts"]
+    (s / "imu_repeat.json").write_text(json.dumps(imu))
+    (s / "session.yaml").write_text(y.replace("path: onboard/imu_data.json", "path: imu_repeat.json"))
+    line = _one_line(CliRunner().invoke(app, ["track", str(s), "--quiet"]))
+    assert f"{s / 'imu_repeat.json'}: gyro sample 25" in line and "sample 20" in line, line
