@@ -38,7 +38,7 @@ def test_only_the_cli_imports_typer_and_nothing_imports_the_cli():
 
 
 #: the stages and algorithms: the file formats are a leaf below all of them
-STAGES = {"segment", "rig", "localize", "track", "export", "evaluate", "pipeline", "cli", "realdata", "config", "calibrate",
+STAGES = {"segment", "rig", "localize", "track", "export", "evaluate", "pipeline", "cli", "realdata", "config", "calibrate", "stages", "batch", "report",
           "fusion", "fusion_rl", "clocksync", "verdict", "markers", "detection", "events", "flow", "sim", "gopro", "plots"}
 
 

@@ -180,9 +180,9 @@ def segment(
     quiet: bool = QuietOpt,
 ) -> None:
     """Split the continuous on-board video into task samples."""
-    from .segment import run_segment
+    from .stages import run_stage
 
-    r = _run(quiet, run_segment, session, clips=clips, suggest=suggest)
+    r = _run(quiet, run_stage, "segment", session, clips=clips, suggest=suggest)
     for w in r.warnings:  # on stderr, --quiet or not
         err.print(f"[yellow]warning: {w}[/]", highlight=False, soft_wrap=True)
     if quiet:
@@ -216,9 +216,9 @@ def calibrate_rig(
     quiet: bool = QuietOpt,
 ) -> None:
     """Put the external cameras in one frame from the AprilTags under them (output/rig.json)."""
-    from .rig import run_calibrate_rig
+    from .stages import run_stage
 
-    r = _run(quiet, run_calibrate_rig, session, refine=refine, n_frames=frames)
+    r = _run(quiet, run_stage, "calibrate-rig", session, refine=refine, n_frames=frames)
     # e.g. a rejected bundle adjustment: on stderr, --quiet or not
     for w in r.warnings:
         err.print(f"[yellow]warning: {w}[/]", highlight=False, soft_wrap=True)
@@ -258,9 +258,9 @@ def localize(
     quiet: bool = QuietOpt,
 ) -> None:
     """The on-board camera's pose in every external frame, from the body markers (output/marker_poses.csv)."""
-    from .localize import run_localize
+    from .stages import run_stage
 
-    r = _run(quiet, run_localize, session)
+    r = _run(quiet, run_stage, "localize", session)
     if quiet:
         return
     table = Table(title="Poses from the body markers")
@@ -283,9 +283,9 @@ def track(
     quiet: bool = QuietOpt,
 ) -> None:
     """The on-board camera's trajectory from the IMU and the marker poses (output/trajectory.tum and more)."""
-    from .track import run_track
+    from .stages import run_stage
 
-    r = _run(quiet, run_track, session, method=method, max_imu_gap_s=max_imu_gap, refine_rig=refine_rig)
+    r = _run(quiet, run_stage, "track", session, method=method, max_imu_gap_s=max_imu_gap, refine_rig=refine_rig)
     # what cannot be trusted is said on stderr, --quiet or not
     for w in r.offsets.get("warnings", []):
         err.print(f"[yellow]warning: {w}[/]")
@@ -450,7 +450,8 @@ def evaluate(
     quiet: bool = QuietOpt,
 ) -> None:
     """Every method per task and over the session against the reference: output/evaluation.json and output/figures/."""
-    from .evaluate import markdown_table, run_evaluate
+    from .evaluate import markdown_table
+    from .stages import run_stage
 
     extra = {}
     try:
@@ -463,7 +464,7 @@ def evaluate(
             extra[name] = (path, fmt or "tum")
     except AgrumiError as e:
         _fail(e)
-    r = _run(quiet, run_evaluate, session, gt=gt, gt_format=gt_format, gt_body=gt_body, T_body_cam=T, gt_offset=gt_offset,
+    r = _run(quiet, run_stage, "evaluate", session, gt=gt, gt_format=gt_format, gt_body=gt_body, T_body_cam=T, gt_offset=gt_offset,
              orbslam=orbslam, orbslam_offset=None if estimate_orbslam_offset else orbslam_offset, estimates=extra,
              alignment=align, max_diff=max_diff)
     if quiet:
@@ -642,6 +643,62 @@ def export(
     rate = r.frames / r.seconds_images if r.seconds_images > 0 else 0.0
     out.print(f"Wrote {r.path}: {r.episodes} episodes, {r.frames} steps ({rate:.0f} images/s)"
               + "".join(f"; UMI plan {p}" for p in r.plans))
+
+
+@app.command()
+def run(
+    paths: list[Path] = typer.Argument(..., help="Sessions, or folders searched for session.yaml (a field day)."),
+    until: Optional[str] = typer.Option(None, help="Stop after this stage: segment, calibrate-rig, localize, track or evaluate."),
+    only: Optional[str] = typer.Option(None, help="Run only this stage (its inputs must be up to date)."),
+    force: bool = typer.Option(False, "--force", help="Rerun stages that are up to date."),
+    jobs: int = typer.Option(1, min=1, help="Sessions at once on this machine (they share its cores)."),
+    ray: bool = typer.Option(False, "--ray", help="Run the sessions as Ray tasks: on the cluster at --ray-address or RAY_ADDRESS, "
+                                                   "else on a local Ray instance it starts."),
+    ray_address: Optional[str] = typer.Option(None, help="With --ray: the cluster to join, e.g. ray://head:10001 or auto."),
+    export: Optional[Path] = typer.Option(None, "--export", help="Then export every session's usable tasks to this dataset."),
+    format: str = typer.Option("umi", "--format", help="The export's format: umi or lerobot."),
+    report: Optional[Path] = typer.Option(None, "--report", help="The run's HTML report (default: agrumi-run-report.html in the first PATH's folder)."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """The whole pipeline on each session: every stage it can run, skipped when up to date; one row per session at the end."""
+    from .batch import run_and_report
+
+    r = _run(quiet, run_and_report, paths, until=until, only=only, force=force, jobs=jobs,
+             ray_address=ray_address, use_ray=ray, export=export, export_format=format,
+             report=report)
+    for s in r.sessions:  # what cannot be trusted, and failures: on stderr, --quiet or not
+        for w in s.warnings:
+            err.print(f"[yellow]warning: {s.name}: {w}[/]", highlight=False, soft_wrap=True)
+        if s.failure:
+            err.print(f"[bold red]agrumi: error:[/] {s.name}: {s.failure}", highlight=False, soft_wrap=True, markup=True)
+    if not quiet:
+        out.print(run_table(r.sessions))
+        if r.export is not None:
+            out.print(f"Exported {r.export.episodes} episodes ({r.export.frames} steps) to {r.export.path}")
+        if r.report:
+            out.print(f"Report: {r.report}")
+    if r.export_failure:
+        err.print(f"[bold red]agrumi: error:[/] export: {r.export_failure}", highlight=False, soft_wrap=True)
+    if any(s.failure for s in r.sessions) or r.export_failure:
+        raise typer.Exit(1)
+
+
+def run_table(sessions) -> Table:
+    """agrumi run's summary: one row per session."""
+    from .stages import ORDER
+
+    table = Table(title="agrumi run")
+    for col in ("session", "tasks", "complete", "verdicts", *ORDER, "result"):
+        table.add_column(col)
+    colour = {"ok": "green", "suspect": "yellow", "bad": "red"}
+    for s in sessions:
+        ver = ", ".join(f"[{colour.get(k, 'white')}]{k} {v}[/]" for k, v in sorted(s.verdicts.items())) or "-"
+        times = [f"{s.stage_times[n]:.0f} s" + ("" if n in s.ran else " (kept)") if n in s.stage_times
+                 else ("[red]failed[/]" if s.failed_stage == n else ("-" if n not in s.skipped else "skip")) for n in ORDER]
+        result = f"[red]{s.failure}[/]" if s.failure else "ok"
+        table.add_row(s.name, "-" if s.tasks is None else str(s.tasks), "-" if s.complete is None else str(s.complete), ver, *times,
+                      result)
+    return table
 
 
 @app.command()

@@ -69,7 +69,8 @@ class Detections:
 def detect_markers(jobs: list[MarkerJob], label: str = "detect", progress: ProgressFn = no_progress,
                    workers: int | None = None) -> list[Detections]:
     """Detections for every frame of every job's video, in the jobs' order."""
-    workers = workers or len(os.sched_getaffinity(0))
+    # agrumi run --jobs N gives each session its share of the cores
+    workers = workers or int(os.environ.get("AGRUMI_WORKERS") or 0) or len(os.sched_getaffinity(0))
     metas, units = [], []
     for k, job in enumerate(jobs):
         with VideoReader(job.video) as r:

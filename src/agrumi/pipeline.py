@@ -1,6 +1,6 @@
-"""``demo``: simulate a session and run every pipeline stage on it.
-
-Each later stage adds itself here; the CLI only prints what this returns.
+"""``demo``: simulate a session, run the pipeline on it (``stages.STAGES``, as
+``agrumi run`` does), then compare with the ground truth, every fusion
+method included. The CLI only prints what this returns.
 """
 
 from __future__ import annotations
@@ -54,10 +54,17 @@ def run_demo(
     gt = session.config.groundtruth
     tasks = read_json(session.path(gt.events))["tasks"] if gt and gt.events else []
     result = DemoResult(out, sim, tasks, stages)
-    from .segment import run_segment
+    # the pipeline as 'agrumi run' runs it (stages.STAGES), each stage recorded
+    from .stages import ORDER, run_if_needed
 
-    result.segments = run_segment(out, progress=progress)
-    stages.append("segment")
+    results = {}
+    for name in ORDER:
+        r, skipped, _ = run_if_needed(name, out, force=True, progress=progress)
+        if skipped is None:
+            results[name] = r
+            stages.append(name)
+    result.segments = results["segment"]
+    result.evaluation = results.get("evaluate")
     found = result.segments.tasks
     if len(found) == len(tasks):
         d_start = max(abs(f.start_frame - t["start_frame"]) for f, t in zip(found, tasks))
@@ -65,41 +72,18 @@ def run_demo(
         result.segment_errors = f"{len(found)} of {len(tasks)} tasks found, boundaries within {max(d_start, d_end)} frames"
     else:
         result.segment_errors = f"{len(found)} tasks found, {len(tasks)} in the ground truth"
-    from .localize import run_localize
-    from .rig import run_calibrate_rig
+    if "localize" in results and gt and gt.rig and gt.trajectory:
+        result.rig_errors, result.localize_errors = _trajectory_errors(session, results["calibrate-rig"].rig, results["localize"])
+    if "track" in results and gt and gt.trajectory:
+        # the comparison: every method on the same inputs and clock offsets as the pipeline's track
+        from .track import METHODS, load_track_inputs, timed_inputs, track_with
 
-    rig = run_calibrate_rig(out, refine=True, progress=progress)
-    stages.append("calibrate-rig --refine")
-    loc = run_localize(out, progress=progress, detections=rig.body_detections)
-    stages.append("localize")
-    if gt and gt.rig and gt.trajectory:
-        result.rig_errors, result.localize_errors = _trajectory_errors(session, rig.rig, loc)
-    from .track import (
-        METHODS,
-        load_track_inputs,
-        task_verdicts,
-        timed_inputs,
-        track_with,
-        write_track_outputs,
-    )
-
-    # every method on the same inputs and clock offsets; the default one's files are written
-    inputs, offsets = timed_inputs(load_track_inputs(out))
-    for k, method in enumerate(METHODS):
-        progress("track", k, len(METHODS))
-        tr = track_with(inputs, offsets, method)
-        if method == "smoother":
-            tr.verdicts = task_verdicts(inputs, tr)
-            tr.outputs = write_track_outputs(inputs.session, tr)
-        if gt and gt.trajectory:
-            result.track_errors[method] = track_errors(session, tr)
-    progress("track", len(METHODS), len(METHODS))
-    stages.append("track")
-    if gt and gt.trajectory:
-        from .evaluate import run_evaluate
-
-        result.evaluation = run_evaluate(out, progress=progress)
-        stages.append("evaluate")
+        inputs, offsets = timed_inputs(load_track_inputs(out))
+        for k, method in enumerate(METHODS):
+            progress("compare methods", k, len(METHODS))
+            result.track_errors[method] = track_errors(session, results["track"] if method == "smoother" else
+                                                       track_with(inputs, offsets, method))
+        progress("compare methods", len(METHODS), len(METHODS))
     return result
 
 

@@ -1,0 +1,138 @@
+"""``agrumi run``: one pipeline definition, records that make it resumable,
+prerequisites the single-stage commands enforce, failure isolation, Ray."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from agrumi.batch import run_sessions
+from agrumi.cli import app
+from agrumi.stages import ORDER, STAGES
+
+TRACK_FILES = STAGES["track"].writes
+
+
+def _copy(src: Path, dst: Path, drop: tuple[str, ...] = ()) -> Path:
+    """The session's inputs linked, its outputs copied but for the stages in ``drop``."""
+    dst.mkdir()
+    for p in src.iterdir():
+        if p.name == "output":
+            shutil.copytree(p, dst / "output", ignore=shutil.ignore_patterns("clips", "umi", ".*", "report.html", "run.log"))
+        elif p.is_dir():
+            (dst / p.name).symlink_to(p.resolve())
+        else:
+            shutil.copy2(p, dst / p.name)
+    for stage in drop:
+        (dst / "output" / "records" / f"{stage}.json").unlink(missing_ok=True)
+        for n in STAGES[stage].writes:
+            q = dst / "output" / n.rstrip("/")
+            shutil.rmtree(q) if q.is_dir() else q.unlink(missing_ok=True)
+    return dst
+
+
+def _bytes(out: Path, names) -> dict[str, bytes]:
+    return {n: (out / n).read_bytes() for n in names}
+
+
+def test_demo_records_every_stage_and_run_skips_what_is_up_to_date(quick_session, tmp_path):
+    for name in ORDER:
+        assert (quick_session / "output" / "records" / f"{name}.json").is_file(), name
+    s = _copy(quick_session, tmp_path / "s")
+    t0 = time.perf_counter()
+    [r] = run_sessions([s])
+    assert r.failure is None and r.ran == [] and set(r.skipped.values()) == {"up to date"}, r
+    assert time.perf_counter() - t0 < 30  # hashes, no decoding
+    # a field only track reads: track reruns, and evaluate after it (its trajectory changed); nothing else
+    cfg = yaml.safe_load((s / "session.yaml").read_text())
+    cfg["onboard"]["imu"]["noise"]["gyro_noise_density"] *= 1.5
+    (s / "session.yaml").write_text(yaml.safe_dump(cfg))
+    [r] = run_sessions([s])
+    assert r.failure is None and r.ran == ["track", "evaluate"], r
+    assert r.tasks == 2 and sum(r.verdicts.values()) == 2 and set(r.stage_times) == set(ORDER)
+    # and again: nothing to do
+    [r] = run_sessions([s])
+    assert r.ran == [], r
+
+
+def test_a_stage_refuses_missing_or_stale_inputs_and_names_the_stage_to_run(quick_session, tmp_path):
+    s = _copy(quick_session, tmp_path / "s")
+    (s / "output" / "onboard_rotation.csv").unlink()
+    r = CliRunner().invoke(app, ["track", str(s), "--quiet"])
+    lines = r.output.strip().splitlines()
+    assert r.exit_code == 1 and len(lines) == 1, r.output
+    assert f"{s / 'output' / 'onboard_rotation.csv'}: not found; run 'agrumi segment {s}' first" in lines[0]
+    shutil.copy(quick_session / "output" / "onboard_rotation.csv", s / "output")
+    cfg = yaml.safe_load((s / "session.yaml").read_text())
+    cfg["thresholds"]["max_fruit_size_m"] = 0.07
+    (s / "session.yaml").write_text(yaml.safe_dump(cfg))
+    r = CliRunner().invoke(app, ["track", str(s), "--quiet"])
+    assert r.exit_code == 1 and "the 'segment' outputs are stale (session.yaml changed where it reads); run 'agrumi segment" in r.output
+
+
+def test_a_failing_session_is_isolated_logged_and_exits_1(quick_session, tmp_path):
+    good = _copy(quick_session, tmp_path / "good")
+    bad = _copy(quick_session, tmp_path / "bad", drop=("segment",))
+    y = (bad / "session.yaml").read_text()
+    (bad / "session.yaml").write_text(y.replace("video: onboard/video.mp4", "video: calibration/cam0_intrinsics.json", 1))
+    r = CliRunner().invoke(app, ["run", str(tmp_path)])
+    assert r.exit_code == 1, r.output
+    log = (bad / "output" / "run.log").read_text()
+    assert log.startswith("agrumi run in 'segment': ") and "not a readable video" in log and "Traceback" in log
+    assert "not a readable video" in r.output and "up to date" not in r.output
+    assert (tmp_path / "agrumi-run-report.html").is_file() and (good / "output" / "report.html").is_file()
+    [g, b] = run_sessions([good, bad])
+    assert g.failure is None and g.ran == [] and b.failed_stage == "segment"
+
+
+def _agrumi_run(s: Path, env: dict | None = None, kill_when=None) -> int:
+    p = subprocess.Popen([sys.executable, "-m", "agrumi", "run", str(s), "--quiet"], env={**os.environ, **(env or {})},
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    while p.poll() is None:
+        if kill_when is not None and kill_when():
+            os.killpg(p.pid, signal.SIGKILL)
+            break
+        time.sleep(0.05)
+    p.communicate(timeout=120)
+    return p.returncode
+
+
+def test_a_killed_run_resumes_and_ends_with_the_same_bytes(quick_session, tmp_path):
+    ref = _bytes(quick_session / "output", TRACK_FILES)
+    s = _copy(quick_session, tmp_path / "s", drop=("track", "evaluate"))
+    out = s / "output"
+    # killed in the middle of track's final renames, then in the middle of evaluate's
+    assert _agrumi_run(s, {"AGRUMI_KILL_AT": "commit:3"}) == -signal.SIGKILL
+    assert not (out / "records" / "track.json").exists()
+    t0 = time.monotonic()
+    assert _agrumi_run(s, kill_when=lambda: (out / "records" / "track.json").is_file() or time.monotonic() - t0 > 300) \
+        == -signal.SIGKILL
+    assert _agrumi_run(s) == 0
+    assert _bytes(out, TRACK_FILES) == ref
+    assert (out / "records" / "evaluate.json").is_file() and (out / "evaluation.json").is_file()
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []
+
+
+def test_sessions_on_a_local_ray_instance_match_the_local_run_byte_for_byte(quick_session, tmp_path):
+    pytest.importorskip("ray")
+    import ray
+
+    ref = _bytes(quick_session / "output", TRACK_FILES)
+    sessions = [_copy(quick_session, tmp_path / f"s{k}", drop=("track", "evaluate")) for k in range(2)]
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        runs = run_sessions(sessions, use_ray=True)
+    finally:
+        ray.shutdown()
+    for s, r in zip(sessions, runs):
+        assert r.failure is None and r.ran == ["track", "evaluate"], r
+        assert _bytes(s / "output", TRACK_FILES) == ref
