@@ -3,6 +3,11 @@ Motive take, written as a user's tools would write them."""
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -56,3 +61,20 @@ def write_motive_take(path: Path, t: np.ndarray, xyz_m: np.ndarray, q_xyzw: np.n
     for k, (tt, (x, y, z), (qx, qy, qz, qw)) in enumerate(zip(t, xyz_m * 1000, q_xyzw)):
         rows.append(f"{k},{tt:.6f},{qx},{qy},{qz},{qw},{x},{y},{z},0.0002" if k != untracked else f"{k},{tt:.6f},,,,,,,,")
     Path(path).write_text("\n".join(rows) + "\n")
+
+
+def run_agrumi(*args, env: dict | None = None, kill_when=None, timeout: float = 600) -> int:
+    """``agrumi ARGS --quiet`` in a subprocess; ``kill_when()`` true sends it (and
+    its worker processes) SIGKILL. Returns the exit code (-9 when killed)."""
+    e = {**os.environ, **(env or {})}
+    # its own process group: a kill takes the detection's worker processes too
+    p = subprocess.Popen([sys.executable, "-m", "agrumi", *args, "--quiet"], env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         start_new_session=True)
+    t0 = time.monotonic()
+    while p.poll() is None and time.monotonic() - t0 < timeout:
+        if kill_when is not None and kill_when():
+            os.killpg(p.pid, signal.SIGKILL)
+            break
+        time.sleep(0.05)
+    p.communicate(timeout=60)
+    return p.returncode

@@ -15,6 +15,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from builders import run_agrumi
+
 from agrumi.cli import app
 from agrumi.segment import OUTPUTS as SEGMENT_OUTPUTS
 
@@ -53,22 +55,6 @@ def _leftovers(out: Path) -> list[str]:
     return sorted(str(p.relative_to(out)) for p in out.rglob(".*"))
 
 
-def _agrumi(*args, env: dict | None = None, kill_when=None, timeout: float = 600) -> int:
-    """Run the CLI in a subprocess; ``kill_when()`` true sends it SIGKILL."""
-    e = {**os.environ, **(env or {})}
-    # its own process group: a kill takes the detection's worker processes too
-    p = subprocess.Popen([sys.executable, "-m", "agrumi", *args, "--quiet"], env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         start_new_session=True)
-    t0 = time.monotonic()
-    while p.poll() is None and time.monotonic() - t0 < timeout:
-        if kill_when is not None and kill_when():
-            os.killpg(p.pid, signal.SIGKILL)
-            break
-        time.sleep(0.05)
-    p.communicate(timeout=60)
-    return p.returncode
-
-
 def _staging_started(out: Path, after_s: float = 0.0):
     t_seen = []
 
@@ -87,12 +73,12 @@ def test_a_stage_killed_while_moving_its_outputs_is_finished_by_the_next_command
     out = s / "output"
     _sentinel(out, files)
     # SIGKILL after the second of the final renames: two files new, the rest old on disk
-    assert _agrumi(stage, str(s), env={"AGRUMI_KILL_AT": "commit:2"}) == -signal.SIGKILL
+    assert run_agrumi(stage, str(s), env={"AGRUMI_KILL_AT": "commit:2"}) == -signal.SIGKILL
     st = _state(out, files)
     assert sorted(st.values()).count("new") == 2, st
     assert any((p / "COMMIT").is_file() for p in out.glob(".staging.*"))
     # the next agrumi command on the session finishes the commit before it reads anything
-    _agrumi("check", str(s))
+    run_agrumi("check", str(s))
     assert set(_state(out, files).values()) == {"new"}
     assert _leftovers(out) == []
 
@@ -104,14 +90,14 @@ def test_a_stage_killed_before_its_commit_leaves_the_last_complete_set(quick_ses
     out = s / "output"
     _sentinel(out, files)
     if point == "staged":  # every file written to the staging folder, none moved yet
-        rc = _agrumi(stage, str(s), env={"AGRUMI_KILL_AT": "staged"})
+        rc = run_agrumi(stage, str(s), env={"AGRUMI_KILL_AT": "staged"})
     elif stage in ("localize", "track"):  # killed in the middle of the long work (each takes 20 s or more)
-        rc = _agrumi(stage, str(s), kill_when=_after(6.0))
+        rc = run_agrumi(stage, str(s), kill_when=_after(6.0))
     else:  # in the middle of the detection, the staging folder made
-        rc = _agrumi(stage, str(s), kill_when=_staging_started(out, after_s=1.0))
+        rc = run_agrumi(stage, str(s), kill_when=_staging_started(out, after_s=1.0))
     assert rc == -signal.SIGKILL
     assert set(_state(out, files).values()) == {"old"}
-    _agrumi("check", str(s))
+    run_agrumi("check", str(s))
     assert set(_state(out, files).values()) == {"old"}
     assert _leftovers(out) == []
 
@@ -127,12 +113,12 @@ def test_an_export_killed_while_writing_images_leaves_the_last_dataset_and_plans
     dataset.write_bytes(b"from the last complete run: dataset")
     (s / "output" / "umi").mkdir()
     _sentinel(s / "output" / "umi", ["dataset_plan.pkl"])
-    rc = _agrumi("export", str(s), "-o", str(dataset), kill_when=lambda: any(tmp_path.glob(".d.zarr.zip.*.tmp")))
+    rc = run_agrumi("export", str(s), "-o", str(dataset), kill_when=lambda: any(tmp_path.glob(".d.zarr.zip.*.tmp")))
     assert rc == -signal.SIGKILL
     assert dataset.read_bytes() == b"from the last complete run: dataset"
     assert _state(s / "output" / "umi", ["dataset_plan.pkl"]) == {"dataset_plan.pkl": "old"}
     # the next export removes the killed run's temporary dataset and staging folder, and succeeds
-    assert _agrumi("export", str(s), "-o", str(dataset)) == 0
+    assert run_agrumi("export", str(s), "-o", str(dataset)) == 0
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
     assert _state(s / "output" / "umi", ["dataset_plan.pkl"]) == {"dataset_plan.pkl": "new"}
     assert _leftovers(s / "output") == []

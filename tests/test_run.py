@@ -3,17 +3,16 @@ prerequisites the single-stage commands enforce, failure isolation, Ray."""
 
 from __future__ import annotations
 
-import os
 import shutil
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 import yaml
 from typer.testing import CliRunner
+
+from builders import run_agrumi
 
 from agrumi.batch import run_sessions
 from agrumi.cli import app
@@ -94,29 +93,17 @@ def test_a_failing_session_is_isolated_logged_and_exits_1(quick_session, tmp_pat
     assert g.failure is None and g.ran == [] and b.failed_stage == "segment"
 
 
-def _agrumi_run(s: Path, env: dict | None = None, kill_when=None) -> int:
-    p = subprocess.Popen([sys.executable, "-m", "agrumi", "run", str(s), "--quiet"], env={**os.environ, **(env or {})},
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    while p.poll() is None:
-        if kill_when is not None and kill_when():
-            os.killpg(p.pid, signal.SIGKILL)
-            break
-        time.sleep(0.05)
-    p.communicate(timeout=120)
-    return p.returncode
-
-
 def test_a_killed_run_resumes_and_ends_with_the_same_bytes(quick_session, tmp_path):
     ref = _bytes(quick_session / "output", TRACK_FILES)
     s = _copy(quick_session, tmp_path / "s", drop=("track", "evaluate"))
     out = s / "output"
     # killed in the middle of track's final renames, then in the middle of evaluate's
-    assert _agrumi_run(s, {"AGRUMI_KILL_AT": "commit:3"}) == -signal.SIGKILL
+    assert run_agrumi("run", str(s), env={"AGRUMI_KILL_AT": "commit:3"}) == -signal.SIGKILL
     assert not (out / "records" / "track.json").exists()
     t0 = time.monotonic()
-    assert _agrumi_run(s, kill_when=lambda: (out / "records" / "track.json").is_file() or time.monotonic() - t0 > 300) \
+    assert run_agrumi("run", str(s), kill_when=lambda: (out / "records" / "track.json").is_file() or time.monotonic() - t0 > 300) \
         == -signal.SIGKILL
-    assert _agrumi_run(s) == 0
+    assert run_agrumi("run", str(s)) == 0
     assert _bytes(out, TRACK_FILES) == ref
     assert (out / "records" / "evaluate.json").is_file() and (out / "evaluation.json").is_file()
     assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []
@@ -136,3 +123,12 @@ def test_sessions_on_a_local_ray_instance_match_the_local_run_byte_for_byte(quic
     for s, r in zip(sessions, runs):
         assert r.failure is None and r.ran == ["track", "evaluate"], r
         assert _bytes(s / "output", TRACK_FILES) == ref
+
+
+def test_two_sessions_at_once_share_the_cores_and_match_one_at_a_time(quick_session, tmp_path):
+    ref = (quick_session / "output" / "evaluation.json").read_bytes()
+    sessions = [_copy(quick_session, tmp_path / f"s{k}", drop=("evaluate",)) for k in range(2)]
+    runs = run_sessions(sessions, jobs=2)
+    assert [r.ran for r in runs] == [["evaluate"], ["evaluate"]] and all(r.failure is None for r in runs), runs
+    for s in sessions:  # the reference's path is the only difference from the fixture's own evaluate
+        assert (s / "output" / "evaluation.json").read_bytes() == ref.replace(str(quick_session).encode(), str(s).encode())

@@ -10,6 +10,7 @@ worker processes (``AGRUMI_WORKERS``).
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import time
 import traceback
@@ -178,7 +179,8 @@ def run_sessions(paths: list[str | Path], until: str | None = None, only: str | 
     jobs = min(jobs, len(sessions))
     workers = max(1, cpu_count() // jobs)  # decoding fills the cores it is given: share them
     results: dict[Path, SessionRun] = {}
-    with ProcessPoolExecutor(jobs) as pool:
+    # spawned, not forked: the parent may hold threads (progress bars, numba) whose locks a fork would copy
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         futs = {pool.submit(_worker, (s, until, only, force, workers)): s for s in sessions}
         for k, f in enumerate(as_completed(futs)):
             results[futs[f]] = SessionRun(**f.result())
