@@ -57,7 +57,7 @@ def test_demo_records_every_stage_and_run_skips_what_is_up_to_date(quick_session
     (s / "session.yaml").write_text(yaml.safe_dump(cfg))
     [r] = run_sessions([s])
     assert r.failure is None and r.ran == ["track", "evaluate"], r
-    assert r.tasks == 2 and sum(r.verdicts.values()) == 2 and set(r.stage_times) == set(ORDER)
+    assert r.tasks == 2 and sum(r.verdicts.values()) == 2 and len(r.task_verdicts) == 2 and set(r.stage_times) == set(ORDER)
     # and again: nothing to do
     [r] = run_sessions([s])
     assert r.ran == [], r
@@ -88,6 +88,7 @@ def test_a_failing_session_is_isolated_logged_and_exits_1(quick_session, tmp_pat
     log = (bad / "output" / "run.log").read_text()
     assert log.startswith("agrumi run in 'segment': ") and "not a readable video" in log and "Traceback" in log
     assert "not a readable video" in r.output and "up to date" not in r.output
+    assert "task verdicts" in r.output and "good" in r.output and "bad" in r.output  # the summary table, a row per session
     assert (tmp_path / "agrumi-run-report.html").is_file() and (good / "output" / "report.html").is_file()
     [g, b] = run_sessions([good, bad])
     assert g.failure is None and g.ran == [] and b.failed_stage == "segment"

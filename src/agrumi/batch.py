@@ -39,7 +39,8 @@ class SessionRun:
     stage_times: dict[str, float] = field(default_factory=dict)  # stages run now, seconds
     tasks: int | None = None
     complete: int | None = None
-    verdicts: dict[str, int] = field(default_factory=dict)
+    verdicts: dict[str, int] = field(default_factory=dict)  # verdict: how many tasks
+    task_verdicts: list[str] = field(default_factory=list)  # each task's, in order
     warnings: list[str] = field(default_factory=list)
     failure: str | None = None
     failed_stage: str | None = None
@@ -129,6 +130,7 @@ def _summarise(session, res: SessionRun) -> None:
         if ver.is_file():
             for v in io.read_json(ver).get("tasks", []):
                 res.verdicts[v["verdict"]] = res.verdicts.get(v["verdict"], 0) + 1
+                res.task_verdicts.append(v["verdict"])
     except (AgrumiError, KeyError, TypeError, AttributeError):
         pass  # a summary of what is readable; the stages' own errors are the failure
     # the stage times of this run, and the recorded ones of stages skipped as up to date

@@ -688,11 +688,11 @@ def run_table(sessions) -> Table:
     from .stages import ORDER
 
     table = Table(title="agrumi run")
-    for col in ("session", "tasks", "complete", "verdicts", *ORDER, "result"):
+    for col in ("session", "tasks", "complete", "task verdicts", *ORDER, "result"):
         table.add_column(col)
     colour = {"ok": "green", "suspect": "yellow", "bad": "red"}
     for s in sessions:
-        ver = ", ".join(f"[{colour.get(k, 'white')}]{k} {v}[/]" for k, v in sorted(s.verdicts.items())) or "-"
+        ver = " ".join(f"[{colour.get(v, 'white')}]{v}[/]" for v in s.task_verdicts) or "-"  # each task's, in order
         times = [f"{s.stage_times[n]:.0f} s" + ("" if n in s.ran else " (kept)") if n in s.stage_times
                  else ("[red]failed[/]" if s.failed_stage == n else ("-" if n not in s.skipped else "skip")) for n in ORDER]
         result = f"[red]{s.failure}[/]" if s.failure else "ok"
