@@ -81,11 +81,10 @@ def run_session(path: str | Path, until: str | None = None, only: str | None = N
     """Every stage the session can run, in order, each skipped when up to date.
     Never raises for the session's own failures: they are in the result."""
     names = _stage_names(until, only)
-    res = SessionRun(str(path))
+    res = SessionRun(str(path), name=Path(path).name)  # the folder: unique in a field day
     session = stage = None
     try:
         session = load_session(path, needs="onboard")
-        res.name = session.config.name or Path(path).name
         for name in names:
             stage = STAGES[name]
             out, skipped, dt = run_if_needed(name, path, force, progress)
