@@ -27,9 +27,23 @@ QUICK_SEED = 10
 @pytest.fixture(scope="session")
 def demo_result(tmp_path_factory):
     """The demo entry point run once on the quick preset (QUICK_SEED)."""
+    import shutil
+
     from agrumi.pipeline import run_demo
 
-    return run_demo(tmp_path_factory.mktemp("sessions") / f"quick-seed{QUICK_SEED}", preset="quick", seed=QUICK_SEED)
+    root = tmp_path_factory.mktemp("sessions")
+    r = run_demo(root / f"quick-seed{QUICK_SEED}", preset="quick", seed=QUICK_SEED)
+    # the outputs as the demo left them: other tests rerun stages on the shared
+    # session (calibrate-rig without --refine, segment --clips), which tests of
+    # agrumi run's records must not see
+    shutil.copytree(r.session / "output", root / "pristine-output")
+    return r
+
+
+@pytest.fixture(scope="session")
+def pristine_output(demo_result) -> Path:
+    """``quick_session``'s output/ as the demo (the pipeline) wrote it."""
+    return demo_result.session.parent / "pristine-output"
 
 
 @pytest.fixture(scope="session")

@@ -25,11 +25,14 @@ TRACK_FILES = ("trajectory.tum", "tcp_trajectory.tum", "camera_trajectory.csv", 
 
 
 def _copy_session(src: Path, dst: Path) -> Path:
-    """The session's inputs linked (they are only read), its outputs copied."""
+    """The session's inputs linked (they are only read), its outputs copied as
+    the demo's pipeline wrote them (conftest's pristine-output: other tests
+    rerun stages on the shared session, which would make these stale)."""
     dst.mkdir()
+    pristine = src.parent / "pristine-output"
     for p in src.iterdir():
         if p.name == "output":
-            shutil.copytree(p, dst / "output", ignore=shutil.ignore_patterns("clips", "umi", ".*"))
+            shutil.copytree(pristine if pristine.is_dir() else p, dst / "output", ignore=shutil.ignore_patterns("clips", "umi", ".*"))
         elif p.is_dir():
             (dst / p.name).symlink_to(p.resolve())
         else:
@@ -238,6 +241,9 @@ def test_a_stage_refuses_external_intrinsics_for_another_resolution(quick_sessio
     """cam1 calibrated at 1280x720 (same aspect) or 800x600 against its 800x450
     video: calibrate-rig exited 0 with a rig 1.8 m off; now it stops first."""
     s = _copy_session(quick_session, tmp_path / "s")
+    # without records (files from an older agrumi): with them, localize would first say
+    # that calibrate-rig is stale, since the intrinsics it was run with changed (tests/test_run.py)
+    shutil.rmtree(s / "output" / "records")
     bad = _wrong_size_intrinsics(s, quick_session, *size)
     before = (s / "output" / "rig.json").read_bytes()
     line = _one_line(CliRunner().invoke(app, [stage, str(s), "--quiet"]))
@@ -315,7 +321,7 @@ def test_broken_files_met_through_the_cli_are_one_line(quick_session, tmp_path):
     mp.write_bytes(bytes(data))
     line = _one_line(CliRunner().invoke(app, ["track", str(s), "--quiet"]))
     assert f"{mp}: line 3: " in line and "0xff" in line, line
-    shutil.copy(quick_session / "output" / "marker_poses.csv", mp)
+    shutil.copy(quick_session.parent / "pristine-output" / "marker_poses.csv", mp)
 
     cam = json.loads((quick_session / "calibration" / "cam0_intrinsics.json").read_text())
     (s / "cam0_huge.json").write_text(json.dumps(cam).replace(f'"fx": {cam["fx"]}', '"fx": 1' + "0" * 400))

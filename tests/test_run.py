@@ -21,12 +21,20 @@ from agrumi.stages import ORDER, STAGES
 TRACK_FILES = STAGES["track"].writes
 
 
-def _copy(src: Path, dst: Path, drop: tuple[str, ...] = ()) -> Path:
-    """The session's inputs linked, its outputs copied but for the stages in ``drop``."""
+@pytest.fixture
+def pristine(quick_session, pristine_output):
+    """A session's inputs and its outputs as the demo's pipeline wrote them."""
+    return quick_session, pristine_output
+
+
+def _copy(src, dst: Path, drop: tuple[str, ...] = ()) -> Path:
+    """The session's inputs linked, its pristine outputs copied but for the stages in ``drop``."""
+    src, outputs = src
     dst.mkdir()
+    shutil.copytree(outputs, dst / "output", ignore=shutil.ignore_patterns("clips", "umi", ".*", "report.html", "run.log"))
     for p in src.iterdir():
         if p.name == "output":
-            shutil.copytree(p, dst / "output", ignore=shutil.ignore_patterns("clips", "umi", ".*", "report.html", "run.log"))
+            continue
         elif p.is_dir():
             (dst / p.name).symlink_to(p.resolve())
         else:
@@ -43,10 +51,10 @@ def _bytes(out: Path, names) -> dict[str, bytes]:
     return {n: (out / n).read_bytes() for n in names}
 
 
-def test_demo_records_every_stage_and_run_skips_what_is_up_to_date(quick_session, tmp_path):
+def test_demo_records_every_stage_and_run_skips_what_is_up_to_date(pristine, tmp_path):
     for name in ORDER:
-        assert (quick_session / "output" / "records" / f"{name}.json").is_file(), name
-    s = _copy(quick_session, tmp_path / "s")
+        assert (pristine[1] / "records" / f"{name}.json").is_file(), name
+    s = _copy(pristine, tmp_path / "s")
     t0 = time.perf_counter()
     [r] = run_sessions([s])
     assert r.failure is None and r.ran == [] and set(r.skipped.values()) == {"up to date"}, r
@@ -63,14 +71,14 @@ def test_demo_records_every_stage_and_run_skips_what_is_up_to_date(quick_session
     assert r.ran == [], r
 
 
-def test_a_stage_refuses_missing_or_stale_inputs_and_names_the_stage_to_run(quick_session, tmp_path):
-    s = _copy(quick_session, tmp_path / "s")
+def test_a_stage_refuses_missing_or_stale_inputs_and_names_the_stage_to_run(pristine, tmp_path):
+    s = _copy(pristine, tmp_path / "s")
     (s / "output" / "onboard_rotation.csv").unlink()
     r = CliRunner().invoke(app, ["track", str(s), "--quiet"])
     lines = r.output.strip().splitlines()
     assert r.exit_code == 1 and len(lines) == 1, r.output
     assert f"{s / 'output' / 'onboard_rotation.csv'}: not found; run 'agrumi segment {s}' first" in lines[0]
-    shutil.copy(quick_session / "output" / "onboard_rotation.csv", s / "output")
+    shutil.copy(pristine[1] / "onboard_rotation.csv", s / "output")
     cfg = yaml.safe_load((s / "session.yaml").read_text())
     cfg["thresholds"]["max_fruit_size_m"] = 0.07
     (s / "session.yaml").write_text(yaml.safe_dump(cfg))
@@ -78,9 +86,9 @@ def test_a_stage_refuses_missing_or_stale_inputs_and_names_the_stage_to_run(quic
     assert r.exit_code == 1 and "the 'segment' outputs are stale (session.yaml changed where it reads); run 'agrumi segment" in r.output
 
 
-def test_a_failing_session_is_isolated_logged_and_exits_1(quick_session, tmp_path):
-    good = _copy(quick_session, tmp_path / "good")
-    bad = _copy(quick_session, tmp_path / "bad", drop=("segment",))
+def test_a_failing_session_is_isolated_logged_and_exits_1(pristine, tmp_path):
+    good = _copy(pristine, tmp_path / "good")
+    bad = _copy(pristine, tmp_path / "bad", drop=("segment",))
     y = (bad / "session.yaml").read_text()
     (bad / "session.yaml").write_text(y.replace("video: onboard/video.mp4", "video: calibration/cam0_intrinsics.json", 1))
     r = CliRunner().invoke(app, ["run", str(tmp_path)])
@@ -94,9 +102,9 @@ def test_a_failing_session_is_isolated_logged_and_exits_1(quick_session, tmp_pat
     assert g.failure is None and g.ran == [] and b.failed_stage == "segment"
 
 
-def test_a_killed_run_resumes_and_ends_with_the_same_bytes(quick_session, tmp_path):
-    ref = _bytes(quick_session / "output", TRACK_FILES)
-    s = _copy(quick_session, tmp_path / "s", drop=("track", "evaluate"))
+def test_a_killed_run_resumes_and_ends_with_the_same_bytes(pristine, tmp_path):
+    ref = _bytes(pristine[1], TRACK_FILES)
+    s = _copy(pristine, tmp_path / "s", drop=("track", "evaluate"))
     out = s / "output"
     # killed in the middle of track's final renames, then in the middle of evaluate's
     assert run_agrumi("run", str(s), env={"AGRUMI_KILL_AT": "commit:3"}) == -signal.SIGKILL
@@ -110,12 +118,12 @@ def test_a_killed_run_resumes_and_ends_with_the_same_bytes(quick_session, tmp_pa
     assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []
 
 
-def test_sessions_on_a_local_ray_instance_match_the_local_run_byte_for_byte(quick_session, tmp_path):
+def test_sessions_on_a_local_ray_instance_match_the_local_run_byte_for_byte(pristine, tmp_path):
     pytest.importorskip("ray")
     import ray
 
-    ref = _bytes(quick_session / "output", TRACK_FILES)
-    sessions = [_copy(quick_session, tmp_path / f"s{k}", drop=("track", "evaluate")) for k in range(2)]
+    ref = _bytes(pristine[1], TRACK_FILES)
+    sessions = [_copy(pristine, tmp_path / f"s{k}", drop=("track", "evaluate")) for k in range(2)]
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         runs = run_sessions(sessions, use_ray=True)
@@ -126,10 +134,10 @@ def test_sessions_on_a_local_ray_instance_match_the_local_run_byte_for_byte(quic
         assert _bytes(s / "output", TRACK_FILES) == ref
 
 
-def test_two_sessions_at_once_share_the_cores_and_match_one_at_a_time(quick_session, tmp_path):
-    ref = (quick_session / "output" / "evaluation.json").read_bytes()
-    sessions = [_copy(quick_session, tmp_path / f"s{k}", drop=("evaluate",)) for k in range(2)]
+def test_two_sessions_at_once_share_the_cores_and_match_one_at_a_time(pristine, tmp_path):
+    ref = (pristine[1] / "evaluation.json").read_bytes()
+    sessions = [_copy(pristine, tmp_path / f"s{k}", drop=("evaluate",)) for k in range(2)]
     runs = run_sessions(sessions, jobs=2)
     assert [r.ran for r in runs] == [["evaluate"], ["evaluate"]] and all(r.failure is None for r in runs), runs
     for s in sessions:  # the reference's path is the only difference from the fixture's own evaluate
-        assert (s / "output" / "evaluation.json").read_bytes() == ref.replace(str(quick_session).encode(), str(s).encode())
+        assert (s / "output" / "evaluation.json").read_bytes() == ref.replace(str(pristine[0]).encode(), str(s).encode())
