@@ -6,16 +6,23 @@ On a simulated session (default: the paper preset, seed 0):
 - per-frame pose errors of ``localize`` for 1, 2 and 3+ markers, and the
   average NEES of its covariances (with the true rig, so only PnP is judged);
 - localize speed: agrumi's tracker against detecting every frame over the
-  whole image, both on every core, in the same run; and against real time
-  (all cameras' frames in their duration).
+  whole image, both on every core, in the same run (``localize_frames`` in
+  this process); and the whole ``agrumi localize`` command in a subprocess,
+  process start to exit, against real time: the real-time factor is the
+  videos' duration (the cameras record at once: the longest) over the
+  command's wall time, beside decoding alone (every frame of every camera,
+  PyAV, FFmpeg's threads on every core, the luma plane as an array).
 
-    python benchmarks/localize.py [SESSION] [--repeat 3]
+    python benchmarks/localize.py [SESSION] [--repeat 3] [--inprocess-repeat 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -39,6 +46,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("session", nargs="?", type=Path)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--inprocess-repeat", type=int, help="repeats of the in-process baseline/tracker table (default: --repeat)")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = a.session or simulate(Path(tmp) / "paper", "paper", seed=0).path
@@ -86,12 +94,13 @@ def main() -> None:
 
         frames = sum(len(rows) for rows in res.rows.values())
         duration = max(len(rows) / 30.0 for rows in res.rows.values())
-        print("\n| localize | time (s), median of %d | frames/s (all cameras) | x real time |" % a.repeat)
+        n_in = a.inprocess_repeat or a.repeat
+        print("\n| localize | time (s), median of %d | frames/s (all cameras) | x real time |" % n_in)
         print("|---|---|---|---|")
         times = {}
         for label, tracker in (("baseline: whole image, every frame", False), ("agrumi: tracker", True)):
             ts = []
-            for _ in range(a.repeat):
+            for _ in range(n_in):
                 t0 = time.perf_counter()
                 localize_frames(s, truth, tracker=tracker)
                 ts.append(time.perf_counter() - t0)
@@ -99,6 +108,40 @@ def main() -> None:
             print(f"| {label} | {times[label]:.2f} | {frames / times[label]:.1f} | {duration / times[label]:.2f} |")
         b, o = times.values()
         print(f"\nspeed-up over the baseline: {b / o:.2f}x")
+        whole_command(root, s, a.repeat)
+
+
+def whole_command(root: Path, s, repeat: int) -> None:
+    """``agrumi localize`` as a user runs it, against real time and decoding alone."""
+    import av
+
+    from agrumi.video import VideoReader
+
+    videos = [s.path(c.video) for c in s.config.external_cameras.values()]
+    duration = 0.0
+    for v in videos:
+        with VideoReader(v) as r:
+            duration = max(duration, len(r.index().pts) / r.fps)
+    floors, commands = [], []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for v in videos:
+            with av.open(str(v)) as c:
+                st = c.streams.video[0]
+                st.thread_type = "AUTO"
+                for frame in c.decode(st):
+                    np.frombuffer(frame.planes[0], np.uint8)
+        floors.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "agrumi", "localize", str(root), "-q"], check=True)
+        commands.append(time.perf_counter() - t0)
+    f, c = statistics.median(floors), statistics.median(commands)
+    print(f"\n| whole command, {len(videos)} cameras, {duration:.1f} s of video (load average {os.getloadavg()[0]:.1f}) | "
+          f"time (s), median of {repeat} | x real time |")
+    print("|---|---|---|")
+    print(f"| decoding alone | {f:.2f} | {duration / f:.2f} |")
+    print(f"| agrumi localize (process start to exit) | {c:.2f} | {duration / c:.2f} |")
+    print(f"\nper repeat (s): decoding {', '.join(f'{x:.2f}' for x in floors)}; command {', '.join(f'{x:.2f}' for x in commands)}")
 
 
 def _tag_distances(truth, cfg) -> list[float]:

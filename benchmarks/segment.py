@@ -1,38 +1,48 @@
-"""Marker detection speed of ``agrumi segment`` against UMI's approach.
+"""The whole ``agrumi segment`` command against decoding alone, and UMI's approach.
 
-Baseline (UMI's scripts/detect_aruco.py, in one process): every frame decoded
-by PyAV, ArucoDetector over the whole image at full resolution, each marker's
-pose from cv2.fisheye.undistortPoints and solvePnP. agrumi: TrackingDetector
-(windows around the last sightings, coarse-to-fine for lost markers, a full
-search every 120 frames) on both cores, poses from bearing vectors.
+- Whole command: ``agrumi segment COPY -q`` in a subprocess, from process
+  start to exit (imports, the detection of the demo and of the gripper-
+  calibration clip, the optical flow, the outputs and the figure), on a copy
+  of the session.
+- Floor: decoding every frame the command decodes (the demo and the
+  calibration clip) with PyAV in this process, FFmpeg's threads on every core
+  (``thread_type AUTO``), each frame's luma plane taken as a numpy array (a
+  view of the decoder's buffer: no colour conversion, no copy). No command
+  that reads every frame can be faster than this.
+- UMI baseline (its scripts/detect_aruco.py loop, in one process): every frame
+  decoded by PyAV and converted to RGB, ArucoDetector over the whole image at
+  full resolution, each marker's pose from cv2.fisheye.undistortPoints and
+  solvePnP. It is timed, and its finger detections are what the command must
+  keep (share kept, and the largest corner difference).
 
-Both run in the same process on the same video; figures are medians of
-``--repeat`` runs. Also reported: the share of the baseline's finger-marker
-detections agrumi keeps, their corner agreement, and frames/s on the same
-video upscaled to 2704x2028 (the GoPro's 2.7K), and decoding alone on both
-cores: no detector that reads every frame can beat the baseline by more than
-the baseline's time over that.
+The floor and the command run alternately, ``--repeat`` times each; reported:
+medians and the median of the per-repeat ratios (the machine's load changes
+both alike), then accuracy against the session's ground truth.
 
-    python benchmarks/segment.py [SESSION] [--repeat 3] [--frames-2k7 300]
+    python benchmarks/segment.py [SESSION] [--repeat 3]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
+import statistics
+import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import av
 import cv2
 import numpy as np
-from common import timed
 
 from agrumi.config import load_session
+from agrumi.io import read_tag_detection_pkl
 from agrumi.markers import aruco_dictionary, aruco_object_corners, detect_aruco
-from agrumi.segment import detect_video
 from agrumi.sim.session import simulate
-from agrumi.video import VideoReader, VideoWriter
+from agrumi.video import VideoReader
 
 
 def umi_baseline(session, video: Path, ids: dict[int, float]) -> list[dict]:
@@ -75,80 +85,71 @@ def compare(base: list[dict], ours: list[dict], finger_ids) -> tuple[float, floa
     return kept / max(total, 1), float(np.max(errs)) if errs else float("nan")
 
 
-def _decode_range(video: Path, index, start: int, stop: int) -> int:
-    with VideoReader(video) as r:
-        return sum(1 for _ in r.frame_range(start, stop, index, gray=True, threads=1))
+def decode_floor(videos: list[Path]) -> tuple[float, int]:
+    """(wall s, frames): every frame decoded, FFmpeg's threads on every core,
+    the luma plane as an array (no conversion)."""
+    t0, n = time.perf_counter(), 0
+    for v in videos:
+        with av.open(str(v)) as c:
+            st = c.streams.video[0]
+            st.thread_type = "AUTO"
+            for frame in c.decode(st):
+                y = frame.planes[0]
+                np.frombuffer(y, np.uint8)
+                n += 1
+    return time.perf_counter() - t0, n
 
 
-def decode_only(video: Path, one_thread: bool = False) -> int:
-    """The floor under any detector that reads every frame: decoding alone, split
-    at keyframes over both cores exactly as agrumi's detection splits it (or on
-    one thread: what the two cores add to decoding)."""
-    import multiprocessing as mp
-    import os
-    from concurrent.futures import ProcessPoolExecutor
-
-    workers = len(os.sched_getaffinity(0))
-    if one_thread:
-        with VideoReader(video) as r:
-            return sum(1 for _ in r.frames(gray=True, threads=1))
-    with VideoReader(video) as r:
-        index = r.index()
-        if len(index.chunks(workers)) == 1:  # one GOP: FFmpeg's own threads, as agrumi does then
-            return sum(1 for _ in r.frames(gray=True, threads=0))
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        return sum(pool.map(_decode_range, *zip(*[(video, index, a, b) for a, b in index.chunks(workers)])))
-
-
-def upscaled(video: Path, out: Path, n: int, size=(2704, 2028)) -> Path:
-    with VideoReader(video) as r, VideoWriter(out, *size, r.fps) as w:
-        for i, f in enumerate(r.frames()):
-            if i >= n:
-                break
-            w.write(cv2.resize(f, size, interpolation=cv2.INTER_CUBIC))
-    return out
+def whole_command(session: Path) -> float:
+    """Wall time of ``agrumi segment SESSION -q`` from process start to exit."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "agrumi", "segment", str(session), "-q"], check=True)
+    return time.perf_counter() - t0
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("session", nargs="?", type=Path)
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--frames-2k7", type=int, default=300)
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        root = a.session or simulate(Path(tmp) / "paper", "paper", seed=0).path
+        src = a.session or simulate(Path(tmp) / "paper", "paper", seed=0).path
+        root = Path(tmp) / "copy"  # the command writes output/: not into the caller's session
+        shutil.copytree(src, root, ignore=shutil.ignore_patterns("output"))
         s = load_session(root)
         g = s.config.gripper
         ids = {g.left_finger.id: g.left_finger.size_m, g.right_finger.id: g.right_finger.size_m, s.config.storage_marker.id: s.config.storage_marker.size_m}
-        fingers = (g.left_finger.id, g.right_finger.id)
-        noop = lambda *x: None  # noqa: E731
-        videos = [("paper", s.path(s.config.onboard.video))]
-        videos.append(("upscaled", upscaled(videos[0][1], Path(tmp) / "v2k7.mp4", a.frames_2k7)))
-        print(f"# segment detection benchmark ({len(__import__('os').sched_getaffinity(0))} cores, OpenCV {cv2.__version__}), median of {a.repeat}\n")
-        print("| video | frames | UMI baseline (s) | agrumi (s) | speed-up | baseline frames/s | agrumi frames/s | finger detections kept "
-              "| max corner diff (px) | decoding alone, both cores (s) | ceiling: baseline / decoding | decoding alone, one thread (s) |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-        for name, video in videos:
-            tb, base = timed(lambda v=video: umi_baseline(s, v, ids), a.repeat)
-            to, ours = timed(lambda v=video: detect_video(s, v, ids, "x", noop).tag_dicts, a.repeat)
-            td, nd = timed(lambda v=video: decode_only(v), a.repeat)
-            t1, n1 = timed(lambda v=video: decode_only(v, one_thread=True), a.repeat)
-            assert nd == n1 == len(base), (nd, n1, len(base))
-            kept, cdiff = compare(base, ours, fingers)
-            n = len(base)
-            with VideoReader(video) as r:
-                res = f"{r.width}x{r.height}"
-            print(f"| {name} {res} | {n} | {tb:.2f} | {to:.2f} | {tb / to:.2f}x | {n / tb:.1f} | {n / to:.1f} | {kept:.2%} | {cdiff:.3f} | {td:.2f} | {tb / td:.2f}x | {t1:.2f} |")
-            sys.stdout.flush()
+        videos = [s.path(s.config.onboard.video)] + ([s.path(s.config.onboard.gripper_calibration)] if s.config.onboard.gripper_calibration else [])
+        floors, commands = [], []
+        for _ in range(a.repeat):
+            td, n = decode_floor(videos)
+            floors.append(td)
+            commands.append(whole_command(root))
+        ratios = [c / f for c, f in zip(commands, floors)]
+        t0 = time.perf_counter()
+        base = umi_baseline(s, videos[0], ids)
+        tb = time.perf_counter() - t0
+        ours = [f["tag_dict"] for f in read_tag_detection_pkl(root / "output/tag_detection.pkl")]
+        kept, cdiff = compare(base, ours, (g.left_finger.id, g.right_finger.id))
+        load = os.getloadavg()[0]
+        print(f"# agrumi segment, whole command ({len(os.sched_getaffinity(0))} cores, OpenCV {cv2.__version__}, load average {load:.1f} at the end)\n")
+        print(f"videos: {', '.join(f'{v.name}' for v in videos)}; {n} frames decoded by the command and by the floor\n")
+        print("| repeat | decoding alone (s) | whole command (s) | ratio |")
+        print("|---|---|---|---|")
+        for i, (f, c) in enumerate(zip(floors, commands)):
+            print(f"| {i + 1} | {f:.2f} | {c:.2f} | {c / f:.2f}x |")
+        print(f"| median | {statistics.median(floors):.2f} | {statistics.median(commands):.2f} | {statistics.median(ratios):.2f}x |")
+        print(f"\nUMI baseline on the demo (one run, detection only, no outputs): {tb:.2f} s ({len(base) / tb:.1f} frames/s); "
+              f"finger detections kept: {kept:.2%}; largest finger-corner difference: {cdiff:.3f} px\n")
+        sys.stdout.flush()
         accuracy(root)
 
 
 def accuracy(root: Path) -> None:
-    """run_segment on the session against its ground truth."""
+    """The command's outputs (output/) against the session's ground truth."""
     from agrumi.io import read_csv, read_json, read_tum
-    from agrumi.segment import run_segment
 
-    r = run_segment(root)
+    tasks = read_json(root / "output/segments.json")["tasks"]
     gt = read_json(root / "groundtruth/events.json")["tasks"]
     sig = read_csv(root / "output/signals.csv", ["width_m", "storage_distance_m"])
     w_true = read_csv(root / "groundtruth/gripper_width.csv", ["width_m"])["width_m"]
@@ -156,12 +157,12 @@ def accuracy(root: Path) -> None:
     st = np.asarray(read_json(root / "groundtruth/imu.json")["T_world_storage"])[:3, 3]
     d_true = np.linalg.norm(xyz - st, axis=1)
     ok, okd = np.isfinite(sig["width_m"]), np.isfinite(sig["storage_distance_m"])
-    pairs = list(zip(r.tasks, gt))
-    print("\n| tasks found / true | max start error (frames) | max end error (frames) | width error, median (mm) | storage distance error, median (mm) |")
-    print("|---|---|---|---|---|")
-    print(f"| {len(r.tasks)} / {len(gt)} | {max(abs(f.start_frame - t['start_frame']) for f, t in pairs)} | "
-          f"{max(abs(f.end_frame - t['end_frame']) for f, t in pairs)} | {np.median(np.abs(sig['width_m'][ok] - w_true[ok])) * 1e3:.2f} | "
-          f"{np.median(np.abs(sig['storage_distance_m'][okd] - d_true[okd])) * 1e3:.2f} |")
+    pairs = list(zip(tasks, gt))
+    print("| tasks found / true | start errors (frames) | end errors (frames) | width error, median (mm) | storage distance error, median (mm) | frames with a storage distance |")
+    print("|---|---|---|---|---|---|")
+    print(f"| {len(tasks)} / {len(gt)} | {', '.join(str(f['start_frame'] - t['start_frame']) for f, t in pairs)} | "
+          f"{', '.join(str(f['end_frame'] - t['end_frame']) for f, t in pairs)} | {np.median(np.abs(sig['width_m'][ok] - w_true[ok])) * 1e3:.2f} | "
+          f"{np.median(np.abs(sig['storage_distance_m'][okd] - d_true[okd])) * 1e3:.2f} | {okd.sum()} |")
 
 
 if __name__ == "__main__":

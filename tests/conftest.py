@@ -50,3 +50,13 @@ def pristine_output(demo_result) -> Path:
 def quick_session(demo_result) -> Path:
     """A quick-preset session (QUICK_SEED) with ground truth."""
     return demo_result.session
+
+
+@pytest.fixture(scope="session")
+def dropout_session(tmp_path_factory) -> Path:
+    """Quick preset, seed 2, finger markers unreadable in 20 % of frames,
+    rendered by the library on every core (test_segment segments it,
+    test_cli renders it again on one core and compares the bytes)."""
+    from agrumi.sim.session import simulate
+
+    return simulate(tmp_path_factory.mktemp("seg") / "dropout", "quick", seed=2, finger_dropout=0.2).path

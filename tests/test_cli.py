@@ -4,6 +4,7 @@ the same seed gives the same session, byte for byte."""
 from __future__ import annotations
 
 import hashlib
+import os
 import subprocess
 import sys
 
@@ -11,7 +12,6 @@ from typer.testing import CliRunner
 
 from agrumi.cli import app
 from agrumi.io import read_tum
-from agrumi.sim.session import simulate
 
 runner = CliRunner()
 
@@ -20,15 +20,18 @@ def digest(root) -> dict[str, str]:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def test_same_seed_same_session_and_quiet_prints_nothing(tmp_path, quick_session):
-    """`agrumi simulate --quiet` prints nothing and writes exactly what the library
-    writes for the same arguments; another seed gives another session."""
-    a, b = tmp_path / "a", tmp_path / "b"
-    res = runner.invoke(app, ["simulate", str(a), "--preset", "quick", "--seed", "5", "--tasks", "1", "--quiet"])
-    assert res.exit_code == 0, res.output
-    assert res.output == ""
-    simulate(b, "quick", seed=5, n_tasks=1, workers=1)
-    da, db = digest(a), digest(b)
+def test_same_seed_same_session_and_quiet_prints_nothing(tmp_path, dropout_session, quick_session):
+    """`agrumi simulate --quiet` on one core prints nothing and writes exactly
+    what the library wrote for the same arguments on every core; another seed
+    gives another session."""
+    a = tmp_path / "a"
+    one_core = lambda: os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # noqa: E731
+    res = subprocess.run([sys.executable, "-m", "agrumi", "simulate", str(a), "--preset", "quick", "--seed", "2",
+                          "--finger-dropout", "0.2", "--quiet"], capture_output=True, text=True, preexec_fn=one_core)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout == "" and res.stderr == ""
+    da = digest(a)
+    db = {k: v for k, v in digest(dropout_session).items() if not k.startswith("output/")}
     assert "onboard/video.mp4" in da and "external/cam1.mp4" in da and "session.yaml" in da
     assert da == db
     ta = read_tum(a / "groundtruth/trajectory.tum")[1]

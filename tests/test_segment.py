@@ -16,12 +16,6 @@ from agrumi.sim.session import simulate
 
 
 @pytest.fixture(scope="module")
-def dropout_session(tmp_path_factory):
-    """Quick preset, seed 2, finger markers unreadable in 20 % of frames."""
-    return simulate(tmp_path_factory.mktemp("seg") / "dropout", "quick", seed=2, finger_dropout=0.2).path
-
-
-@pytest.fixture(scope="module")
 def occluded_session(tmp_path_factory):
     """Quick preset, seed 3, a leaf swaying in front of the storage marker."""
     return simulate(tmp_path_factory.mktemp("seg") / "occluded", "quick", seed=3, storage_occluded=True).path
@@ -148,6 +142,36 @@ def test_tracking_detector_keeps_the_full_search_detections(quick_session):
     diff = np.array([np.abs(f[k]["corners"] - b["corners"]).max() for f, b, k in base if k in f])
     # at this small resolution a handful of frames settle on another sub-pixel corner
     assert np.mean(diff > 0.5) < 0.005 and np.percentile(diff, 99) < 0.05, (diff.max(), np.mean(diff > 0.5))
+
+
+def test_outputs_do_not_depend_on_the_number_of_workers(quick_session, tmp_path, monkeypatch):
+    """segment with 1 worker (one decoding range) and with 2 (the video cut at
+    a keyframe) writes the same files, byte for byte: the trackers restart at
+    every keyframe and the range before measures the rotation into the next
+    range's first frame, so no range's first frame is left without one."""
+    from agrumi.video import VideoReader
+
+    with VideoReader(quick_session / "onboard/video.mp4") as r:
+        assert len(r.index().chunks(2)) == 2  # two ranges really
+    outs = {}
+    for workers in (1, 2):
+        root = tmp_path / f"w{workers}"
+        shutil.copytree(quick_session, root, ignore=shutil.ignore_patterns("output"))
+        monkeypatch.setenv("AGRUMI_WORKERS", str(workers))
+        run_segment(root)
+        outs[workers] = root / "output"
+    for name in ("segments.json", "signals.csv", "onboard_rotation.csv", "segments.png"):
+        assert (outs[1] / name).read_bytes() == (outs[2] / name).read_bytes(), name
+    # the pickle's bytes depend on which objects are shared (its memo), so its values
+    a, b = (read_tag_detection_pkl(o / "tag_detection.pkl") for o in (outs[1], outs[2]))
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert x["frame_idx"] == y["frame_idx"] and x["time"] == y["time"] and x["tag_dict"].keys() == y["tag_dict"].keys()
+        for k, tag in x["tag_dict"].items():
+            assert tag.keys() == y["tag_dict"][k].keys()
+            assert all(np.array_equal(v, y["tag_dict"][k][f]) for f, v in tag.items()), (x["frame_idx"], k)
+    rot = read_csv(outs[2] / "onboard_rotation.csv", ["rx"])["rx"]
+    assert np.flatnonzero(np.isnan(rot)).tolist() == [0]  # the video's first frame only
 
 
 def test_cli_segment_with_clips_and_suggestions(quick_session):

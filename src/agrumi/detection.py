@@ -61,8 +61,8 @@ class Detections:
     height: int
     fps: float
     #: with ``MarkerJob.rotation``: (N,4) rotation vector from the previous frame
-    #: (rad, camera frame) and inlier tracks; NaN where there is none (the first
-    #: frame of each decoded range, too few tracks)
+    #: (rad, camera frame) and inlier tracks; NaN where there is none (the
+    #: video's first frame, too few tracks)
     rotations: np.ndarray | None = None
 
 
@@ -84,7 +84,8 @@ def detect_markers(jobs: list[MarkerJob], label: str = "detect", progress: Progr
         results, done = [], 0
         for k, a, b in units:
             base = done
-            results.append(_detect_range(jobs[k], metas[k][0], a, b, lambda i, base=base: progress(label, base + i, total)))
+            # one range alone: FFmpeg's threads decode it on every core
+            results.append(_detect_range(jobs[k], metas[k][0], a, b, lambda i, base=base: progress(label, base + i, total), threads=0))
             done += b - a
     else:
         # Processes, not threads: with threads the per-marker Python work and
@@ -108,8 +109,17 @@ def detect_markers(jobs: list[MarkerJob], label: str = "detect", progress: Progr
     progress(label, total, total)
     out = []
     for k, (index, fps, w, h) in enumerate(metas):
-        tag_dicts = [t for (j, _, _), (r, _) in zip(units, results) if j == k for t in r]
-        rot = np.concatenate([x for (j, _, _), (_, x) in zip(units, results) if j == k]) if jobs[k].rotation else None
+        mine = [res for (j, _, _), res in zip(units, results) if j == k]
+        tag_dicts = [t for tags, _, _ in mine for t in tags]
+        rot = None
+        if jobs[k].rotation:
+            parts = [x.copy() for _, x, _ in mine]
+            # a range's first rotation (into its keyframe) is the one the range
+            # before measured on its extra frame
+            for part, (_, _, edge) in zip(parts[1:], mine[:-1]):
+                if edge is not None and len(part):
+                    part[0] = edge
+            rot = np.concatenate(parts)
         out.append(Detections(np.arange(len(tag_dicts)) / fps, tag_dicts, w, h, fps, rot))
     return out
 
@@ -123,14 +133,21 @@ def _init_worker(counts) -> None:
     cv2.setNumThreads(1)  # one core per worker
 
 
-def _detect_unit(job: MarkerJob, index: FrameIndex, u: int, start: int, stop: int) -> tuple[list[dict], np.ndarray]:
+def _detect_unit(job: MarkerJob, index: FrameIndex, u: int, start: int, stop: int) -> tuple[list[dict], np.ndarray, np.ndarray | None]:
     def report(i: int) -> None:
         _COUNTS[u] = i
 
-    return _detect_range(job, index, start, stop, report)
+    return _detect_range(job, index, start, stop, report, threads=1)  # the workers fill the cores
 
 
-def _detect_range(job: MarkerJob, index: FrameIndex, start: int, stop: int, report) -> tuple[list[dict], np.ndarray]:
+def _detect_range(job: MarkerJob, index: FrameIndex, start: int, stop: int, report, threads: int = 1) -> tuple[list[dict], np.ndarray, np.ndarray | None]:
+    """The range's tag_dicts, rotations ((n,4), the first NaN) and, when a range
+    follows, the rotation into its first frame (else None).
+
+    The outputs must not depend on how the video was cut into ranges: the
+    trackers restart at every keyframe (a range starts at one), and the range
+    before decodes one frame past its end for the rotation into the next
+    range's first frame, which needs the frame before it."""
     if job.tracker is not None:
         finder = TrackingDetector(job.dictionary, set(job.ids), **job.tracker)
     else:
@@ -140,12 +157,19 @@ def _detect_range(job: MarkerJob, index: FrameIndex, start: int, stop: int, repo
     rotation = RotationTracker(job.camera, job.mask, job.fixed_box) if job.rotation else None
     out: list[dict] = []
     rot: list[np.ndarray] = []
-    whole = start == 0 and stop == len(index.pts)
+    keyframes = set(index.keyframes.tolist())
+    end = stop + 1 if rotation is not None and stop < len(index.pts) else stop
+    edge = None
     with VideoReader(job.video) as r:
-        # one decoder thread per worker when the video is split: the workers fill the cores
-        for gray in r.frame_range(start, stop, index, gray=True, threads=0 if whole else 1):
+        for i, gray in enumerate(r.frame_range(start, end, index, gray=True, threads=threads), start):
+            restart = i in keyframes
+            if i == stop:  # the next range's first frame: only the rotation into it
+                edge = rotation(gray, restart=True)
+                break
+            if restart and job.tracker is not None:
+                finder.restart()
             if rotation is not None:
-                rot.append(rotation(gray))
+                rot.append(rotation(gray, restart=restart))
             if keep is not None:
                 gray = cv2.bitwise_and(gray, keep)
             tags = {}
@@ -162,4 +186,4 @@ def _detect_range(job: MarkerJob, index: FrameIndex, start: int, stop: int, repo
             if len(out) % 10 == 0:
                 report(len(out))
     report(len(out))
-    return out, np.array(rot).reshape(-1, 4)
+    return out, np.array(rot).reshape(-1, 4), edge

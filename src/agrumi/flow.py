@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 #: features are tracked on a copy this wide (px): 320 px left the IMU's offset
 #: 0.9 ms off on a quick session, 480 px 0.3 ms
@@ -26,9 +25,13 @@ TRACK_WIDTH = 480
 #: bearings further than this from the optical axis are not tracked (deg): the
 #: image circle's edge is dark and most distorted
 MAX_OFF_AXIS_DEG = 75.0
-#: fewer tracks than this: detect new corners
-MIN_TRACKS = 60
-MAX_CORNERS = 120
+#: fewer tracks than this: detect new corners. LK's cost is per track and
+#: was most of segment's per-frame work: with 40 (20) instead of 120 (60) the
+#: IMU's offset from the video came out 0.17-0.81 ms off on four simulated
+#: sessions (paper seed 0, quick seeds 0, 10, 105) against 0.22-0.58 ms, in
+#: 2.8 ms a frame instead of 5.2
+MIN_TRACKS = 20
+MAX_CORNERS = 40
 #: a track that comes back further than this from where it started is dropped (px)
 FB_MAX_PX = 0.5
 
@@ -37,8 +40,9 @@ def kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
     """The rotation M minimising sum w |b - M a|^2 over unit vectors (N,3)."""
     H = (a * w[:, None]).T @ b
     U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    return Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:  # a reflection: flip the least axis (no np.diag: this runs 4 times a frame)
+        Vt = Vt * np.array([[1.0], [1.0], [-1.0]])
+    return Vt.T @ U.T
 
 
 def robust_rotation(a: np.ndarray, b: np.ndarray, iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:
@@ -49,8 +53,9 @@ def robust_rotation(a: np.ndarray, b: np.ndarray, iterations: int = 4) -> tuple[
     w = np.ones(len(a))
     for _ in range(iterations):
         M = kabsch(a, b, w)
-        r = np.linalg.norm(b - a @ M.T, axis=1)
-        w = (r < 3 * max(1.4826 * np.median(r), 1e-4)).astype(float)
+        e = b - a @ M.T
+        r = np.sqrt(np.einsum("ij,ij->i", e, e))
+        w = (r < 3 * max(1.4826 * float(np.median(r)), 1e-4)).astype(float)
     return M.T, w > 0
 
 
@@ -72,7 +77,15 @@ def gripper_box(tcp_m: np.ndarray, max_width_m: float, max_fruit_m: float) -> np
 class RotationTracker:
     """Feed it consecutive grey frames; each call gives the rotation vector
     (rad, camera frame) from the previous frame to this one, and the number of
-    inlier tracks, or NaNs for the first frame or too few tracks."""
+    inlier tracks, or NaNs for the first frame or too few tracks.
+
+    ``restart=True`` (detection passes it at every keyframe, where a decoding
+    range may begin): the tracks and the last rotation are dropped and begun
+    again from this frame, so what follows does not depend on the frames
+    before it, and the outputs are the same however the video is cut into
+    ranges. The rotation into the restart frame itself comes from fresh
+    corners on the previous frame, and so depends on that frame alone (the
+    range before decodes it, see ``detection``)."""
 
     def __init__(self, camera, mask: np.ndarray | None = None, fixed_box: np.ndarray | None = None) -> None:
         self.camera, self.scale = camera, TRACK_WIDTH / camera.width
@@ -90,41 +103,63 @@ class RotationTracker:
             # IMU's offset 3-5 ms off. Its box, in the camera frame, is masked.
             hull, _ = camera.project(box_corners(fixed_box))
             cv2.fillConvexPoly(self.mask, cv2.convexHull(np.round(hull * self.scale).astype(np.int32)), 0)
-        self.prev, self.pts, self.last_R = None, None, np.eye(3)
+        # pts (N,1,2) float32 on the small image and their bearings (N,3), kept
+        # together: each frame's bearings are the next frame's starting ones
+        self.prev, self.pts, self.bearings, self.last_R = None, None, None, np.eye(3)
 
-    def __call__(self, gray: np.ndarray) -> np.ndarray:
-        g = cv2.resize(gray, (self.mask.shape[1], self.mask.shape[0]), interpolation=cv2.INTER_AREA)
+    def small(self, gray: np.ndarray) -> np.ndarray:
+        return cv2.resize(gray, (self.mask.shape[1], self.mask.shape[0]), interpolation=cv2.INTER_AREA)
+
+    def _bearings(self, pts: np.ndarray) -> np.ndarray:
+        return self.camera.unproject(pts.reshape(-1, 2) / self.scale)[0]
+
+    def _corners(self, g: np.ndarray):
+        new = cv2.goodFeaturesToTrack(g, MAX_CORNERS, 0.01, 8, mask=self.mask)
+        return (None, None) if new is None else (new, self._bearings(new))
+
+    def _step(self, prev, g, pts, a, last_R):
+        """Tracks ``pts`` (bearings ``a``) from ``prev`` to ``g``: (output, the
+        surviving tracks, their bearings, the rotation or identity)."""
         out = np.full(4, np.nan)
-        if self.prev is not None and self.pts is not None and len(self.pts) >= 8:
-            p0 = self.pts.reshape(-1, 2)
-            a, _ = self.camera.unproject(p0 / self.scale)
-            # Start each track where the last rotation would take it: in an
-            # 8 rad/s twist a corner moves 15 px a frame, and LK started at zero
-            # motion stops short, more so as the twist speeds up, which put the
-            # IMU's offset 3-4 ms late.
-            guess, _ = self.camera.project(a @ self.last_R)
-            guess = (guess * self.scale).astype(np.float32).reshape(-1, 1, 2)
-            flags = cv2.OPTFLOW_USE_INITIAL_FLOW
-            p1, st, _ = cv2.calcOpticalFlowPyrLK(self.prev, g, self.pts, guess, winSize=(21, 21), maxLevel=3, flags=flags)
-            # and back again: a track that does not return to its start slipped
-            back, st2, _ = cv2.calcOpticalFlowPyrLK(g, self.prev, p1, self.pts.copy(), winSize=(21, 21), maxLevel=3, flags=flags)
-            ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - self.pts).reshape(-1, 2), axis=1) < FB_MAX_PX)
-            p0, p1 = p0[ok], p1[ok].reshape(-1, 2)
-            self.pts = p1.reshape(-1, 1, 2)
-            if len(p0) >= 8:
-                a, _ = self.camera.unproject(p0 / self.scale)
-                b, _ = self.camera.unproject(p1 / self.scale)
-                R, inl = robust_rotation(a, b)
-                out = np.r_[Rotation.from_matrix(R).as_rotvec(), inl.sum()]
-                self.pts = self.pts[inl]  # tracks on the fingers or a held apple are dropped
-                self.last_R = R
-            else:
-                self.last_R = np.eye(3)
+        if pts is None or len(pts) < 8:
+            return out, pts, a, np.eye(3)
+        # Start each track where the last rotation would take it: in an
+        # 8 rad/s twist a corner moves 15 px a frame, and LK started at zero
+        # motion stops short, more so as the twist speeds up, which put the
+        # IMU's offset 3-4 ms late.
+        guess, _ = self.camera.project(a @ last_R)
+        guess = (guess * self.scale).astype(np.float32).reshape(-1, 1, 2)
+        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, g, pts, guess, winSize=(21, 21), maxLevel=3, flags=flags)
+        # and back again: a track that does not return to its start slipped
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(g, prev, p1, pts.copy(), winSize=(21, 21), maxLevel=3, flags=flags)
+        ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - pts).reshape(-1, 2), axis=1) < FB_MAX_PX)
+        a, p1 = a[ok], p1[ok]
+        if len(p1) < 8:  # (unproject cannot take no points)
+            return out, p1, self._bearings(p1) if len(p1) else np.zeros((0, 3)), np.eye(3)
+        b = self._bearings(p1)
+        R, inl = robust_rotation(a, b)
+        # cv2.Rodrigues, not scipy's Rotation: the same vector, and workers
+        # then do not import scipy (up to a second of start-up each on this machine)
+        out = np.r_[cv2.Rodrigues(R)[0].ravel(), inl.sum()]
+        return out, p1[inl], b[inl], R  # tracks on the fingers or a held apple are dropped
+
+    def __call__(self, gray: np.ndarray, restart: bool = False) -> np.ndarray:
+        g = self.small(gray)
+        if restart:
+            out = np.full(4, np.nan)
+            if self.prev is not None:  # from fresh corners on the previous frame only
+                out = self._step(self.prev, g, *self._corners(self.prev), self.last_R)[0]
+            self.pts, self.bearings, self.last_R = None, None, np.eye(3)
         else:
-            self.last_R = np.eye(3)
+            out, self.pts, self.bearings, self.last_R = self._step(self.prev, g, self.pts, self.bearings, self.last_R) \
+                if self.prev is not None else (np.full(4, np.nan), None, None, np.eye(3))
         if self.pts is None or len(self.pts) < MIN_TRACKS:
-            new = cv2.goodFeaturesToTrack(g, MAX_CORNERS, 0.01, 8, mask=self.mask)
+            new, nb = self._corners(g)
             if new is not None:
-                self.pts = new if self.pts is None or not len(self.pts) else np.concatenate([self.pts, new])
+                if self.pts is None or not len(self.pts):
+                    self.pts, self.bearings = new, nb
+                else:
+                    self.pts, self.bearings = np.concatenate([self.pts, new]), np.concatenate([self.bearings, nb])
         self.prev = g
         return out

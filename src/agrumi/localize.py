@@ -22,12 +22,12 @@ The math takes and returns arrays; ``run_localize`` does the I/O.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from . import io
 from .clocksync import relative_clock_offset
@@ -80,15 +80,14 @@ def _faces_camera(T_cam_oc: np.ndarray, layout: Layout, ids) -> bool:
 def _jacobian(camera, T: np.ndarray, X: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     """d pixels / d [dp, dtheta] with T -> (R Exp(dtheta) on the left, t + dp)."""
     R, t = T[:3, :3], T[:3, 3]
-    base, _ = camera.project(X @ R.T + t)
-    J = np.empty((base.size, 6))
-    for k in range(6):
-        d = np.zeros(6)
-        d[k] = eps
-        Rk = Rotation.from_rotvec(d[3:]).as_matrix() @ R
-        px, _ = camera.project(X @ Rk.T + t + d[:3])
-        J[:, k] = (px - base).ravel() / eps
-    return J
+    # the base and the six perturbed copies of the points in one projection
+    # (this ran for every posed external frame, one projection at a time)
+    Xc = X @ R.T
+    pts = [Xc + t] + [Xc + t + d for d in np.eye(3) * eps]
+    pts += [X @ (cv2.Rodrigues(d)[0] @ R).T + t for d in np.eye(3) * eps]
+    px, _ = camera.project(np.concatenate(pts))
+    px = px.reshape(7, -1)
+    return ((px[1:] - px[0]) / eps).T
 
 
 def multi_marker_pose(corners_px: dict[int, np.ndarray], layout: Layout, camera, ambiguity_ratio: float = 2.0) -> PoseEstimate | None:
@@ -132,10 +131,18 @@ def multi_marker_pose(corners_px: dict[int, np.ndarray], layout: Layout, camera,
 MISFIT_QUANTILE = 0.99
 
 
-def _misfit(s2: float, dof: int, sigma2: float) -> bool:
-    from scipy.stats import chi2
+@functools.lru_cache(maxsize=None)
+def _misfit_ratio(dof: int) -> float:
+    """chi2.ppf(MISFIT_QUANTILE, dof) / dof, once per dof: chi2.ppf costs
+    0.2 ms a call and ran a dozen times per frame; scipy.special, not
+    scipy.stats (a second to import here), and the same formula as chi2's."""
+    from scipy.special import gammaincinv
 
-    return s2 > sigma2 * chi2.ppf(MISFIT_QUANTILE, dof) / dof
+    return float(2 * gammaincinv(dof / 2, MISFIT_QUANTILE)) / dof
+
+
+def _misfit(s2: float, dof: int, sigma2: float) -> bool:
+    return s2 > sigma2 * _misfit_ratio(dof)
 
 
 def pooled_sigma_px(estimates: list[PoseEstimate], floor: float = 0.05) -> float:
@@ -201,6 +208,13 @@ def body_marker_jobs(session: Session, tracker: bool = True) -> dict[str, Marker
     # The body markers are small in the external views (20-40 px): the coarse
     # search needs a 640-px-wide copy and OpenCV's default minimum size.
     opts = {"coarse_width": 640, "coarse_min_perimeter": 0.03, "coarse_every": 2, "full_every": 60} if tracker else None
+    if opts is not None and len(cfg.gripper.body_markers) > 1:
+        # they are all on the gripper: lost ones are looked for near the ones
+        # seen, within their farthest spacing in marker sides, doubled for
+        # foreshortening (a marker seen at 60 deg looks half as wide)
+        centres = np.array([m.T_cam_marker.as_matrix()[:3, 3] for m in cfg.gripper.body_markers])
+        spread = float(np.max(np.linalg.norm(centres[:, None] - centres[None], axis=2)))
+        opts["group_reach"] = 2 * spread / min(m.size_m for m in cfg.gripper.body_markers) + 1
     # Edge-fitted corners: OpenCV's SUBPIX pulls a small marker's corners
     # 0.3 px inwards, which puts the pose about 1 cm too far at 1.2 m.
     return {n: MarkerJob(session.path(c.video), cfg.gripper.dictionary, ids, tracker=opts, edge_refine=True)

@@ -203,11 +203,16 @@ class TrackingDetector:
     - Every ``full_every`` calls the whole image is searched at full
       resolution, so nothing small stays lost for long.
 
+    - ``group_reach``: the markers are on one rigid body, their centres at
+      most this many marker sides apart (the gripper's body markers): while
+      any of them is seen, the coarse search for the others covers only the
+      region within that reach of it, not the whole image.
+
     One instance per sequence of frames: it keeps state between calls.
     """
 
     def __init__(self, dictionary, ids: set[int], coarse_width: int = 320, margin: float = 0.4, full_every: int = 120,
-                 memory: int = 90, coarse_every: int = 3, coarse_min_perimeter: float = 0.1):
+                 memory: int = 90, coarse_every: int = 3, coarse_min_perimeter: float = 0.1, group_reach: float | None = None):
         self.fine = aruco_detector(dictionary)
         self.window_det = aruco_detector(dictionary)
         self.window_params = cv2.aruco.DetectorParameters()
@@ -221,10 +226,19 @@ class TrackingDetector:
         # full search every ``full_every`` calls is soon enough
         cp.minMarkerPerimeterRate = coarse_min_perimeter
         self.coarse_det.setDetectorParameters(cp)
+        self.coarse_params, self.coarse_min_perimeter, self.group_reach = cp, coarse_min_perimeter, group_reach
         self.ids, self.coarse_width, self.margin = set(ids), coarse_width, margin
         self.full_every, self.memory, self.coarse_every = full_every, memory, coarse_every
         self.last: dict[int, tuple[np.ndarray, int]] = {}  # id -> (corners, call it was last seen in)
         self.motion: dict[int, np.ndarray] = {}  # id -> corner displacement over the last call
+        self.calls = 0
+
+    def restart(self) -> None:
+        """Forget every marker and search the next frame whole, as on the first
+        call. Detection calls it at every keyframe (where a decoding range may
+        begin), so the result does not depend on how the video was cut."""
+        self.last.clear()
+        self.motion.clear()
         self.calls = 0
 
     def _window(self, corners: np.ndarray, shape: tuple[int, int], grow: float) -> tuple[int, int, int, int]:
@@ -276,10 +290,31 @@ class TrackingDetector:
         # the storage marker matters when near, and is large in the image then.
         if missing and self.calls % self.coarse_every == 0:
             f = max(1.0, gray.shape[1] / self.coarse_width)
-            small = cv2.resize(gray, None, fx=1 / f, fy=1 / f, interpolation=cv2.INTER_AREA) if f > 1 else gray
-            for mid, c in detect_aruco(self.coarse_det, small).items():
+            y0, y1, x0, x1 = 0, gray.shape[0], 0, gray.shape[1]
+            if self.group_reach is not None and out:
+                # The body's other markers are near the ones seen: on the
+                # external cameras this search of the whole image for the
+                # markers facing away took half of the detection's time.
+                allc = np.concatenate(list(out.values()))
+                side = max(float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max()) for c in out.values())
+                y0, y1, x0, x1 = self._window(allc, gray.shape, 0.0)
+                pad = int(np.ceil(self.group_reach * side))
+                y0, y1, x0, x1 = max(y0 - pad, 0), min(y1 + pad, gray.shape[0]), max(x0 - pad, 0), min(x1 + pad, gray.shape[1])
+            region = gray[y0:y1, x0:x1]
+            small = cv2.resize(region, None, fx=1 / f, fy=1 / f, interpolation=cv2.INTER_AREA) if f > 1 else region
+            if region.shape != gray.shape:
+                # the same smallest marker (in pixels) as on the whole image:
+                # OpenCV's minimum is a fraction of the image's size
+                whole = max(gray.shape) / f
+                self.coarse_params.minMarkerPerimeterRate = float(min(self.coarse_min_perimeter * whole / max(small.shape), 4.0))
+                self.coarse_det.setDetectorParameters(self.coarse_params)
+            found_small = detect_aruco(self.coarse_det, np.ascontiguousarray(small)) if min(small.shape) >= 8 else {}
+            if region.shape != gray.shape:
+                self.coarse_params.minMarkerPerimeterRate = self.coarse_min_perimeter
+                self.coarse_det.setDetectorParameters(self.coarse_params)
+            for mid, c in found_small.items():
                 if mid in missing:
-                    cf = c * f
+                    cf = c * f + [x0, y0]
                     perimeter = float(np.sum(np.linalg.norm(cf - np.roll(cf, 1, axis=0), axis=1)))
                     found = self._in_window(gray, self._window(cf, gray.shape, 0.5), perimeter)
                     if mid in found:
@@ -307,33 +342,35 @@ def refine_corners_by_edges(gray: np.ndarray, corners: np.ndarray, cells: int = 
     reach = float(np.clip(0.6 * cell, 1.0, 4.0))
     offs = np.linspace(-reach, reach, 17)
     centre = c.mean(axis=0)
+    # The four edges' profiles at once (one remap, no loop over profiles): this
+    # ran for every marker of every external frame, and the loop was most of
+    # localize's time
+    A, B = c, np.roll(c, -1, axis=0)  # edge i runs from corner i to corner i+1
+    d = (B - A) / np.maximum(np.linalg.norm(B - A, axis=1), 1e-9)[:, None]
+    n = np.stack([d[:, 1], -d[:, 0]], axis=1)
+    n[np.einsum("ij,ij->i", n, (A + B) / 2 - centre) < 0] *= -1  # outwards
+    t = np.linspace(0.2, 0.8, samples)
+    base = A[:, None, :] + t[None, :, None] * (B - A)[:, None, :]  # (4, samples, 2)
+    pts = base[:, :, None, :] + offs[None, None, :, None] * n[:, None, None, :]  # (4, samples, offsets, 2)
+    pts = pts.reshape(4 * samples, len(offs), 2)
+    prof = cv2.remap(gray, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR).astype(np.float64)
+    inner, outer = prof[:, :3].mean(1), prof[:, -3:].mean(1)
+    mid = (inner + outer) / 2
+    above = prof >= mid[:, None]
+    cross = ~above[:, :-1] & above[:, 1:]
+    # the crossing nearest the guessed edge (the first of equals)
+    j = np.argmin(np.where(cross, np.abs(offs[:-1]), np.inf), axis=1)
+    rows = np.arange(len(prof))
+    p0, p1 = prof[rows, j], prof[rows, j + 1]
+    f = (mid - p0) / np.maximum(p1 - p0, 1e-9)
+    ok = (outer - inner > min_contrast) & cross.any(axis=1)
+    where = base.reshape(-1, 2) + ((offs[j] + f * (offs[j + 1] - offs[j])))[:, None] * np.repeat(n, samples, axis=0)
     lines = []
     for i in range(4):
-        a, b = c[i], c[(i + 1) % 4]
-        d = (b - a) / max(np.linalg.norm(b - a), 1e-9)
-        n = np.array([d[1], -d[0]])
-        if n @ ((a + b) / 2 - centre) < 0:
-            n = -n  # outwards
-        t = np.linspace(0.2, 0.8, samples)
-        base = a + t[:, None] * (b - a)
-        pts = base[:, None, :] + offs[None, :, None] * n  # (samples, offsets, 2)
-        prof = cv2.remap(gray, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR).astype(np.float64)
-        inner, outer = prof[:, :3].mean(1), prof[:, -3:].mean(1)
-        good = outer - inner > min_contrast
-        edge = []
-        for k in np.flatnonzero(good):
-            mid = (inner[k] + outer[k]) / 2
-            above = prof[k] >= mid
-            j = np.flatnonzero(~above[:-1] & above[1:])
-            if len(j) == 0:
-                continue
-            j = j[np.argmin(np.abs(offs[j]))]
-            f = (mid - prof[k, j]) / max(prof[k, j + 1] - prof[k, j], 1e-9)
-            edge.append(base[k] + (offs[j] + f * (offs[j + 1] - offs[j])) * n)
-        if len(edge) < 4:
+        e = where[i * samples:(i + 1) * samples][ok[i * samples:(i + 1) * samples]]
+        if len(e) < 4:
             lines.append(None)
             continue
-        e = np.array(edge)
         m = e.mean(0)
         _, _, vt = np.linalg.svd(e - m)
         lines.append((m, vt[0]))
@@ -343,11 +380,13 @@ def refine_corners_by_edges(gray: np.ndarray, corners: np.ndarray, cells: int = 
         if l1 is None or l2 is None:
             continue
         (p1, d1), (p2, d2) = l1, l2
-        A = np.array([d1, -d2]).T
-        if abs(np.linalg.det(A)) < 1e-6:
+        # p1 + s d1 = p2 + u d2 by Cramer's rule (np.linalg on a 2x2 costs more than the rest)
+        det = float(d2[0] * d1[1] - d1[0] * d2[1])
+        if abs(det) < 1e-6:
             continue
-        s, _ = np.linalg.solve(A, p2 - p1)
+        rx, ry = p2 - p1
+        s = float(d2[0] * ry - d2[1] * rx) / det
         x = p1 + s * d1
-        if np.linalg.norm(x - c[i]) < max(2.0, 0.5 * cell):  # a big jump means the edges were misread
+        if np.hypot(*(x - c[i])) < max(2.0, 0.5 * cell):  # a big jump means the edges were misread
             out[i] = x
     return out

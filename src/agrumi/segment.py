@@ -54,6 +54,18 @@ def mask_image(width: int, height: int, polygons: list) -> np.ndarray | None:
     return m
 
 
+def onboard_job(session: Session, video: Path, ids: dict[int, float], fast: bool = True, rotation: bool = False) -> MarkerJob:
+    """The detection job for an on-board video: the markers ``ids`` ({id:
+    size}) and their poses; see ``detect_video``."""
+    with VideoReader(video) as r:
+        cam = session.onboard_camera(r.width, r.height)
+        mask = mask_image(r.width, r.height, session.config.onboard.mask_polygons)
+    th = session.config.thresholds
+    box = gripper_box(np.asarray(session.config.gripper.tcp_offset_m), th.max_gripper_width_m, th.max_fruit_size_m)
+    return MarkerJob(Path(video), session.config.gripper.dictionary, frozenset(ids), cam, dict(ids), mask, {} if fast else None,
+                     rotation=rotation, fixed_box=box)
+
+
 def detect_video(session: Session, video: Path, ids: dict[int, float], label: str, progress: ProgressFn,
                  fast: bool = True, workers: int | None = None, rotation: bool = False) -> Detections:
     """UMI's tag_dict for every frame of an on-board video: the markers ``ids``
@@ -61,14 +73,7 @@ def detect_video(session: Session, video: Path, ids: dict[int, float], label: st
     ``fast=False`` searches every whole frame at full resolution, as UMI does.
     ``rotation``: the camera's frame-to-frame rotation too (``flow``), which
     times the IMU against the video (``clocksync``)."""
-    with VideoReader(video) as r:
-        cam = session.onboard_camera(r.width, r.height)
-        mask = mask_image(r.width, r.height, session.config.onboard.mask_polygons)
-    th = session.config.thresholds
-    box = gripper_box(np.asarray(session.config.gripper.tcp_offset_m), th.max_gripper_width_m, th.max_fruit_size_m)
-    job = MarkerJob(Path(video), session.config.gripper.dictionary, frozenset(ids), cam, dict(ids), mask, {} if fast else None,
-                    rotation=rotation, fixed_box=box)
-    return detect_markers([job], label, progress, workers)[0]
+    return detect_markers([onboard_job(session, video, ids, fast, rotation)], label, progress, workers)[0]
 
 
 def raw_widths(d: Detections, session: Session) -> np.ndarray:
@@ -139,7 +144,13 @@ def run_segment(session_path: str | Path, clips: bool = False, suggest: bool = F
         cfg = session.config
         g = cfg.gripper
         ids = {g.left_finger.id: g.left_finger.size_m, g.right_finger.id: g.right_finger.size_m, cfg.storage_marker.id: cfg.storage_marker.size_m}
-        d = detect_video(session, session.path(cfg.onboard.video), ids, "segment: detect", progress, rotation=True)
+        jobs = [onboard_job(session, session.path(cfg.onboard.video), ids, rotation=True)]
+        if cfg.onboard.gripper_calibration:
+            jobs.append(onboard_job(session, session.path(cfg.onboard.gripper_calibration), ids))
+        # the calibration clip in the same pool as the demo: its one range runs
+        # beside the demo's, not after them (on the paper preset it took 3 s alone)
+        _import_in_background("agrumi.plots", "agrumi.events")
+        d, *cal = detect_markers(jobs, "segment: detect", progress)
         found = {name: np.array([mid in t for t in d.tag_dicts]) for name, mid in
                  (("left_finger", g.left_finger.id), ("right_finger", g.right_finger.id), ("storage", cfg.storage_marker.id))}
         if not (found["left_finger"].any() or found["right_finger"].any()):
@@ -148,9 +159,8 @@ def run_segment(session_path: str | Path, clips: bool = False, suggest: bool = F
                 f"{g.dictionary}) found in any of the {len(d.tag_dicts)} frames checked (100 %)"
             )
         raw = raw_widths(d, session)
-        if cfg.onboard.gripper_calibration:
-            cal_d = detect_video(session, session.path(cfg.onboard.gripper_calibration), ids, "segment: calibration", progress)
-            calibration = calibrate_from_clip(raw_widths(cal_d, session))
+        if cal:
+            calibration = calibrate_from_clip(raw_widths(cal[0], session))
         else:
             calibration = calibrate_from_demo(raw, cfg.thresholds.max_gripper_width_m)
         width = raw - calibration.offset_m
@@ -174,6 +184,24 @@ def run_segment(session_path: str | Path, clips: bool = False, suggest: bool = F
             written += _write_clips(stage, session, d, tasks, progress)
     result.outputs += io.final_paths(stage, out, written)
     return result
+
+
+def _import_in_background(*modules: str) -> None:
+    """Import what the outputs need (matplotlib: ~1 s) while the detection's
+    workers run, instead of after them, when it would be the only thing
+    running. The parent only waits meanwhile; an import the main thread
+    reaches first just waits for this one (Python's import lock)."""
+    import importlib
+    import threading
+
+    def run() -> None:
+        try:
+            for m in modules:
+                importlib.import_module(m)
+        except Exception:  # noqa: BLE001 - the main thread imports it again and reports
+            pass
+
+    threading.Thread(target=run, daemon=True).start()
 
 
 #: the files every run writes (clips/ with --clips)
