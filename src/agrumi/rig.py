@@ -156,6 +156,17 @@ def _unpack(x: np.ndarray) -> np.ndarray:
     return transform_from_rt(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:6])
 
 
+def _unpack_many(x: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) from N packed poses (6N,): one Rotation call for all of them
+    (one call per pose was most of the bundle adjustment's time)."""
+    v = x.reshape(-1, 6)
+    T = np.tile(np.eye(4), (len(v), 1, 1))
+    if len(v):
+        T[:, :3, :3] = Rotation.from_rotvec(v[:, :3]).as_matrix()
+        T[:, :3, 3] = v[:, 3:]
+    return T
+
+
 def _mean_pose(Ts: list[np.ndarray]) -> np.ndarray:
     R = Rotation.from_matrix(np.stack([T[:3, :3] for T in Ts])).mean().as_matrix()
     return transform_from_rt(R, np.median(np.stack([T[:3, 3] for T in Ts]), axis=0))
@@ -277,13 +288,15 @@ def refine_rig(rig: dict[str, np.ndarray], mounts: dict[str, np.ndarray], camera
     x0 = np.concatenate([np.zeros(6 * len(free)), np.zeros(6 * len(instants))])
     tag_corners = {o: apriltag_object_corners(s) for o, s in tag_sizes.items()}
 
+    init_oc_arr = np.stack([init_oc[i] for i in instants]) if instants else np.zeros((0, 4, 4))
+
     def unpack(x):
+        """(rig, (n_instants, 4, 4) gripper poses in the order of ``instants``)."""
         r = {"cam0": rig["cam0"]}
-        for k, c in enumerate(free):
-            r[c] = rig[c] @ _unpack(x[6 * k: 6 * k + 6])
         off = 6 * len(free)
-        oc = {i: init_oc[i] @ _unpack(x[off + 6 * slot[i]: off + 6 * slot[i] + 6]) for i in instants}
-        return r, oc
+        for c, d in zip(free, _unpack_many(x[:off])):
+            r[c] = rig[c] @ d
+        return r, init_oc_arr @ _unpack_many(x[off:])
 
     # Residuals in batches (one projection per camera pair and per camera), in
     # the order of the observations: the loop version spent 60 s in numpy calls.
@@ -294,7 +307,7 @@ def refine_rig(rig: dict[str, np.ndarray], mounts: dict[str, np.ndarray], camera
     body_rows = {c: [k for k, b in enumerate(body) if b.cam == c] for c in body_cams}
     body_obj = {c: np.concatenate([body[k].object_points for k in body_rows[c]]) for c in body_cams}
     body_img = {c: np.concatenate([body[k].image_points for k in body_rows[c]]) for c in body_cams}
-    body_inst = {c: np.concatenate([[body[k].instant] * len(body[k].object_points) for k in body_rows[c]]) for c in body_cams}
+    body_inst = {c: np.concatenate([[slot[body[k].instant]] * len(body[k].object_points) for k in body_rows[c]]) for c in body_cams}
     # where each view's rows go in the residual vector (views in their given order)
     sizes = [b.image_points.size for b in body]
     starts = np.cumsum([0] + sizes)[:-1]
@@ -309,8 +322,7 @@ def refine_rig(rig: dict[str, np.ndarray], mounts: dict[str, np.ndarray], camera
             tag_res[idx] = px[None] - measured[idx]
         body_res = np.zeros(sum(sizes))
         for c in body_cams:
-            Tc = invert(r[c])
-            T = np.stack([Tc @ oc[i] for i in instants])[np.searchsorted(instants, body_inst[c])]
+            T = (invert(r[c]) @ oc)[body_inst[c]]
             pc = np.einsum("nij,nj->ni", T[:, :3, :3], body_obj[c]) + T[:, :3, 3]
             px, _ = cameras[c].project(pc)
             body_res[body_pos[c]] = (px - body_img[c]).ravel()
