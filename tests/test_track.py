@@ -418,3 +418,42 @@ def test_track_repose_a_camera_that_disagrees_with_the_rig(tmp_path, quick_sessi
     # measured 4.3 mm against 2.0 with the true rig (20 mm / 1.5 deg knocked:
     # several centimetres where the gripper works before the re-pose)
     assert err < 2.5 * base + 0.001, (err, base)
+
+
+def test_evaluate_takes_tracks_clock_offsets_while_they_are_current(tmp_path, quick_session, pristine_output, monkeypatch):
+    """``evaluate`` fuses with the offsets ``track`` wrote instead of searching
+    the clocks again; the trajectories are those of a fresh search, and a
+    changed input makes the recorded offsets stale."""
+    from builders import copy_session
+
+    import agrumi.track as track
+    from agrumi.evaluate import session_estimates
+
+    s = load_session(copy_session(quick_session, pristine_output, tmp_path / "s"))
+    rec = track.recorded_offsets(s)
+    assert rec is not None
+    offsets, max_gap = rec
+    written = read_json(s.output / "time_offsets.json")
+    assert offsets["imu"] == written["imu"] and offsets["cameras"] == written["cameras"] and max_gap == 0.1
+    reused = session_estimates(s)
+    monkeypatch.setattr(track, "recorded_offsets", lambda session: None)
+    searched = session_estimates(s)
+    assert list(reused) == list(searched)
+    for m in reused:
+        np.testing.assert_allclose(reused[m].p, searched[m].p, atol=1e-9, err_msg=m)
+        np.testing.assert_allclose(reused[m].R, searched[m].R, atol=1e-9, err_msg=m)
+    monkeypatch.undo()
+    mp = s.output / "marker_poses.csv"
+    mp.write_text(mp.read_text() + "\n")
+    assert track.recorded_offsets(s) is None
+
+
+def test_the_demos_track_loaded_its_kernels_from_the_warmed_cache(demo_result):
+    """The demo compiles numba's kernels in a background process
+    (``compiled.warm_up``) while the stages before track run; track and the
+    rl method then load every kernel from the cache and compile none."""
+    from agrumi.fusion import _eskf_forward, _preintegrate_pieces, _rts_backward
+    from agrumi.fusion_rl import _rl_run
+
+    for kernel in (_eskf_forward, _preintegrate_pieces, _rts_backward, _rl_run):
+        assert sum(kernel.stats.cache_hits.values()) >= 1 and not kernel.stats.cache_misses, kernel

@@ -140,9 +140,9 @@ class EvaluationResult:
 def session_estimates(session) -> dict[str, Trajectory]:
     """Every ``agrumi track`` method on the session, at every on-board frame
     (the same inputs and clock offsets for all)."""
-    from .track import METHODS, load_track_inputs, timed_inputs, track_with
+    from .track import METHODS, session_inputs, track_with
 
-    inputs, offsets = timed_inputs(load_track_inputs(session.root))
+    inputs, offsets = session_inputs(session)
     out = {}
     for m in METHODS:
         r = track_with(inputs, offsets, m)

@@ -120,9 +120,14 @@ def _segment_writes() -> tuple[str, ...]:
     return OUTPUTS
 
 
-def _track_writes() -> tuple[str, ...]:
-    from .track import TRACK_OUTPUTS
+#: every file ``track`` writes (``track.write_track_outputs``). Listed here, not
+#: imported from track: that import (clocksync, fusion, numba) cost every
+#: command about a second of start-up
+TRACK_OUTPUTS = ("trajectory.tum", "tcp_trajectory.tum", "camera_trajectory.csv", "trajectory_quality.csv", "time_offsets.json",
+                 "verdicts.json", "rig_refined.json")
 
+
+def _track_writes() -> tuple[str, ...]:
     return tuple(n for n in TRACK_OUTPUTS if n != "rig_refined.json")
 
 
@@ -284,11 +289,25 @@ def check_prerequisites(name: str, session: Session) -> None:
                              f"run 'agrumi {before} {session.root}' first (or 'agrumi run {session.root}')")
 
 
+def handed_over(name: str, results: dict[str, Any]) -> dict:
+    """What stage ``name`` can take from the ``results`` of stages run before it
+    in the same process, so that no work is done twice: ``localize`` takes the
+    body-marker detections ``calibrate-rig --refine`` made on the same videos
+    with the same detector (decoding them again was a third of the demo's
+    pipeline time). These are not parameters: the outputs are the same."""
+    if name == "localize":
+        detections = getattr(results.get("calibrate-rig"), "body_detections", None)
+        if detections is not None:
+            return {"detections": detections}
+    return {}
+
+
 def run_if_needed(name: str, session_path: str | Path, force: bool = True, progress: ProgressFn = no_progress,
-                  params: dict | None = None) -> tuple[Any, str | None, float]:
+                  params: dict | None = None, handover: dict | None = None) -> tuple[Any, str | None, float]:
     """One stage: (its result, None, seconds) when it ran, (None, why, 0) when
     it was skipped (it does not apply, or, unless ``force``, it is up to date).
-    Prerequisites are checked first; its record is written after."""
+    Prerequisites are checked first; its record is written after.
+    ``handover``: from ``handed_over``, passed to the stage's function, not recorded."""
     stage = STAGES[name]
     session = load_session(session_path, needs="onboard" if name == "segment" else None)
     ok, why = stage.applies(session)
@@ -302,7 +321,7 @@ def run_if_needed(name: str, session_path: str | Path, force: bool = True, progr
     cache = rec.get("hash_cache") if isinstance(rec.get("hash_cache"), dict) else {}
     inputs = stage_inputs(stage, session, cache)
     t0 = time.perf_counter()
-    result = stage.run(session_path, progress=progress, **params)
+    result = stage.run(session_path, progress=progress, **params, **(handover or {}))
     dt = time.perf_counter() - t0
     write_record(session, stage, stage.recorded(params), inputs, dt, cache)
     return result, None, dt

@@ -47,6 +47,9 @@ from .fusion import (
     interpolate_markers,
 )
 from .fusion_rl import fuse_rl
+# the files track owns, written together (a file of an earlier run that this one
+# does not write, the verdicts or the refined rig, is removed with them)
+from .stages import TRACK_OUTPUTS
 from .progress import ProgressFn, no_progress
 from .video import VideoReader
 
@@ -217,13 +220,48 @@ def resolve_ambiguous(inputs: TrackInputs, offsets: dict) -> tuple[dict[str, Cam
     return out, stats
 
 
-def timed_inputs(inputs: TrackInputs) -> tuple[TrackInputs, dict]:
-    """The clock offsets (``clock_offsets``), then the ambiguous poses resolved
-    with them: the inputs every method fuses, and the offsets."""
-    offsets = clock_offsets(inputs)
+def timed_inputs(inputs: TrackInputs, offsets: dict | None = None) -> tuple[TrackInputs, dict]:
+    """The clock offsets (``clock_offsets``, unless given), then the ambiguous
+    poses resolved with them: the inputs every method fuses, and the offsets."""
+    if offsets is None:
+        offsets = clock_offsets(inputs)
     cameras, stats = resolve_ambiguous(inputs, offsets)
     offsets = {**offsets, "ambiguous_poses": stats}
     return dataclasses.replace(inputs, cameras=cameras), offsets
+
+
+#: what time_offsets.json adds to the clock offsets (not an input of the fusion)
+_RESULT_KEYS = ("method", "ambiguous_poses", "gravity_world_m_s2", "gravity_std_m_s2", "imu_bias")
+
+
+def recorded_offsets(session: Session) -> tuple[dict, float] | None:
+    """(the clock offsets, max_imu_gap_s) that ``agrumi track`` wrote to
+    time_offsets.json, when its record says its inputs and outputs are as they
+    are now; else None. ``evaluate`` and ``demo`` take them rather than search
+    the clocks again: the search is most of ``track``'s time."""
+    from .stages import STAGES, read_record, up_to_date
+
+    rec = read_record(session, "track")
+    path = session.output / "time_offsets.json"
+    if rec is None or not path.is_file():
+        return None
+    params = rec.get("parameters") or {}
+    if not up_to_date(session, STAGES["track"], params)[0]:
+        return None
+    d = io.read_json(path)
+    if not isinstance(d, dict) or not isinstance(d.get("imu"), dict) or not isinstance(d.get("cameras"), dict):
+        return None
+    return {k: v for k, v in d.items() if k not in _RESULT_KEYS}, float(params.get("max_imu_gap_s", 0.1))
+
+
+def session_inputs(session: Session) -> tuple[TrackInputs, dict]:
+    """The inputs every method fuses and their clock offsets, as ``track``
+    found them when its outputs are current (``recorded_offsets``), else searched again."""
+    rec = recorded_offsets(session)
+    if rec is None:
+        return timed_inputs(load_track_inputs(session.root))
+    offsets, max_gap = rec
+    return timed_inputs(load_track_inputs(session.root, max_gap), offsets)
 
 
 def load_track_inputs(session_path: str | Path, max_imu_gap_s: float = 0.1) -> TrackInputs:
@@ -511,12 +549,6 @@ def write_refined_rig(session: Session, corrections: dict[str, dict], out_dir: P
     io.write_rig_json(out, cams, method="agrumi track --refine-rig: each camera but the first against the "
                                            "IMU and the other cameras' fused trajectory")
     return out
-
-
-#: the files ``track`` owns: written together, and a file of an earlier run
-#: that this one does not write (verdicts, the refined rig) removed with them
-TRACK_OUTPUTS = ("trajectory.tum", "tcp_trajectory.tum", "camera_trajectory.csv", "trajectory_quality.csv", "time_offsets.json",
-                 "verdicts.json", "rig_refined.json")
 
 
 def write_track_outputs(session: Session, res: TrackResult, corrections: dict | None = None) -> list[Path]:
