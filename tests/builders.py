@@ -4,6 +4,7 @@ Motive take, written as a user's tools would write them."""
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -78,3 +79,25 @@ def run_agrumi(*args, env: dict | None = None, kill_when=None, timeout: float = 
         time.sleep(0.05)
     p.communicate(timeout=60)
     return p.returncode
+
+
+def copy_session(src: Path, outputs: Path, dst: Path, drop: tuple[str, ...] = ()) -> Path:
+    """A session at ``dst``: ``src``'s inputs linked, ``outputs`` (an output/
+    folder, e.g. conftest's pristine one) copied but for the stages in ``drop``."""
+    from agrumi.stages import STAGES
+
+    dst.mkdir()
+    shutil.copytree(outputs, dst / "output", ignore=shutil.ignore_patterns("clips", "umi", ".*", "report.html", "run.log"))
+    for p in src.iterdir():
+        if p.name == "output":
+            continue
+        elif p.is_dir():
+            (dst / p.name).symlink_to(p.resolve())
+        else:
+            shutil.copy2(p, dst / p.name)
+    for stage in drop:
+        (dst / "output" / "records" / f"{stage}.json").unlink(missing_ok=True)
+        for n in STAGES[stage].writes:
+            q = dst / "output" / n.rstrip("/")
+            shutil.rmtree(q) if q.is_dir() else q.unlink(missing_ok=True)
+    return dst

@@ -6,7 +6,7 @@ from pathlib import Path
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "agrumi"
 #: arrays in, arrays out: these never read or write files
-PURE_MATH = ["geometry.py", "camera.py", "imu.py", "events.py", "evaluation.py", "fusion.py", "fusion_rl.py", "clocksync.py", "flow.py", "verdict.py", "sim/motion.py", "sim/raycast.py", "sim/imu_synth.py"]
+PURE_MATH = ["geometry.py", "camera.py", "imu.py", "events.py", "evaluation.py", "fusion.py", "fusion_rl.py", "compiled.py", "clocksync.py", "flow.py", "verdict.py", "sim/motion.py", "sim/raycast.py", "sim/imu_synth.py"]
 IO_MODULES = {"io", "video", "cli", "pipeline", "av", "yaml", "typer", "rich"}
 
 
@@ -39,7 +39,7 @@ def test_only_the_cli_imports_typer_and_nothing_imports_the_cli():
 
 #: the stages and algorithms: the file formats are a leaf below all of them
 STAGES = {"segment", "rig", "localize", "track", "export", "evaluate", "pipeline", "cli", "realdata", "config", "calibrate", "stages", "batch", "report",
-          "fusion", "fusion_rl", "clocksync", "verdict", "markers", "detection", "events", "flow", "sim", "gopro", "plots"}
+          "fusion", "fusion_rl", "compiled", "clocksync", "verdict", "markers", "detection", "events", "flow", "sim", "gopro", "plots"}
 
 
 def test_the_io_package_is_a_leaf_that_holds_every_format():

@@ -12,7 +12,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from builders import run_agrumi
+from builders import copy_session, run_agrumi
 
 from agrumi.batch import run_sessions
 from agrumi.cli import app
@@ -29,22 +29,7 @@ def pristine(quick_session, pristine_output):
 
 def _copy(src, dst: Path, drop: tuple[str, ...] = ()) -> Path:
     """The session's inputs linked, its pristine outputs copied but for the stages in ``drop``."""
-    src, outputs = src
-    dst.mkdir()
-    shutil.copytree(outputs, dst / "output", ignore=shutil.ignore_patterns("clips", "umi", ".*", "report.html", "run.log"))
-    for p in src.iterdir():
-        if p.name == "output":
-            continue
-        elif p.is_dir():
-            (dst / p.name).symlink_to(p.resolve())
-        else:
-            shutil.copy2(p, dst / p.name)
-    for stage in drop:
-        (dst / "output" / "records" / f"{stage}.json").unlink(missing_ok=True)
-        for n in STAGES[stage].writes:
-            q = dst / "output" / n.rstrip("/")
-            shutil.rmtree(q) if q.is_dir() else q.unlink(missing_ok=True)
-    return dst
+    return copy_session(src[0], src[1], dst, drop)
 
 
 def _bytes(out: Path, names) -> dict[str, bytes]:
@@ -141,3 +126,12 @@ def test_two_sessions_at_once_share_the_cores_and_match_one_at_a_time(pristine, 
     assert [r.ran for r in runs] == [["evaluate"], ["evaluate"]] and all(r.failure is None for r in runs), runs
     for s in sessions:  # the reference's path is the only difference from the fixture's own evaluate
         assert (s / "output" / "evaluation.json").read_bytes() == ref.replace(str(pristine[0]).encode(), str(s).encode())
+
+
+def test_localize_given_calibrate_rigs_detections_writes_what_it_finds_alone(pristine, tmp_path):
+    """In one process (``agrumi run``, ``agrumi demo``) localize takes the body-marker
+    detections calibrate-rig --refine made (``stages.handed_over``) instead of
+    decoding again: the marker poses are byte for byte those it writes alone."""
+    s = _copy(pristine, tmp_path / "s", drop=("localize",))
+    assert run_agrumi("localize", str(s)) == 0
+    assert (s / "output" / "marker_poses.csv").read_bytes() == (pristine[1] / "marker_poses.csv").read_bytes()

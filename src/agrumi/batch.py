@@ -22,7 +22,7 @@ from . import io
 from .config import load_session
 from .errors import AgrumiError, InputError
 from .progress import ProgressFn, no_progress
-from .stages import ORDER, STAGES, read_record, run_if_needed
+from .stages import ORDER, STAGES, handed_over, read_record, run_if_needed
 
 #: the decoding workers a session may start (detection.py reads it)
 WORKERS_ENV = "AGRUMI_WORKERS"
@@ -85,12 +85,18 @@ def run_session(path: str | Path, until: str | None = None, only: str | None = N
     session = stage = None
     try:
         session = load_session(path, needs="onboard")
+        if "track" in names:
+            from .compiled import start_background_warm_up
+
+            start_background_warm_up()  # numba's first compile on a core the stages before track leave idle
+        results: dict = {}
         for name in names:
             stage = STAGES[name]
-            out, skipped, dt = run_if_needed(name, path, force, progress)
+            out, skipped, dt = run_if_needed(name, path, force, progress, handover=handed_over(name, results))
             if skipped is not None:
                 res.skipped[name] = skipped
                 continue
+            results[name] = out
             res.ran.append(name)
             res.stage_times[name] = round(dt, 2)
             res.warnings += [str(w) for w in getattr(out, "warnings", []) or []]

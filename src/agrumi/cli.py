@@ -745,3 +745,11 @@ def demo(
         out.print("Per task (agrumi evaluate; figures in output/figures/):")
         out.print(markdown_table(r.evaluation), markup=False, highlight=False, soft_wrap=True)
     out.print("Stages run: " + ", ".join(r.stages))
+    if r.timings:
+        table = Table(title="Time per step (CPU: this process and its finished workers)")
+        for col in ("step", "wall (s)", "CPU (s)"):
+            table.add_column(col, justify="right" if col != "step" else "left")
+        for step, wall, cpu in r.timings:
+            table.add_row(step, f"{wall:.1f}", f"{cpu:.1f}")
+        table.add_row("total", f"{sum(w for _, w, _ in r.timings):.1f}", f"{sum(c for _, _, c in r.timings):.1f}")
+        out.print(table)

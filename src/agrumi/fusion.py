@@ -510,6 +510,9 @@ def fuse(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_cam
          options: FusionOptions = FusionOptions()) -> FusedTrajectory:
     """Filter (and with ``options.smooth``, smooth) the IMU with the pose
     measurements; the camera pose at ``t_query`` (session clock)."""
+    from .compiled import wait_for_warm_up
+
+    wait_for_warm_up()  # a background compile of these kernels, if one runs, is not done twice
     with _small_pages():
         return _fuse(imu, meas, t_query, T_imu_cam, noise, options)
 

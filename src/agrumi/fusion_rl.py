@@ -269,6 +269,9 @@ def fuse_rl(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_
     """robot_localization's EKF over the poses and the IMU; the camera pose at
     ``t_query``. The filter starts at the first pose (before it, the IMU alone
     cannot place the gripper), as it does when the pose topic comes first."""
+    from .compiled import wait_for_warm_up
+
+    wait_for_warm_up()  # a background compile of the kernels, if one runs, is not done twice
     check_overlap(imu, meas)
     R_ic = T_imu_cam[:3, :3]
     g_w = initial_gravity(imu, meas, R_ic)

@@ -5,6 +5,9 @@ method included. The CLI only prints what this returns.
 
 from __future__ import annotations
 
+import os
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +31,25 @@ class DemoResult:
     #: {method: (position RMSE m, max m, rotation RMSE deg, max deg)}
     track_errors: dict = field(default_factory=dict)
     evaluation: object | None = None  # evaluate.EvaluationResult: per task
+    #: [(step, wall s, CPU s)] in the order run; CPU includes finished worker processes
+    timings: list[tuple[str, float, float]] = field(default_factory=list)
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process and of its children that have ended (the
+    stages' worker pools end with their stage)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+@contextmanager
+def timed(step: str, timings: list[tuple[str, float, float]]):
+    """Append (step, wall s, CPU s) of the block to ``timings``."""
+    w, c = time.perf_counter(), _cpu_s()
+    try:
+        yield
+    finally:
+        timings.append((step, time.perf_counter() - w, _cpu_s() - c))
 
 
 def _is_agrumi_session(path: Path) -> bool:
@@ -48,21 +70,29 @@ def run_demo(
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()) and not _is_agrumi_session(out):
         raise InputError(f"{out}: exists and does not hold an agrumi demo session; choose another folder")
-    sim = simulate(out, preset, seed=seed, overwrite=True, progress=progress)
+    from .compiled import start_background_warm_up
+
+    start_background_warm_up()  # numba's first compile, on whatever core the stages leave idle
+    timings: list[tuple[str, float, float]] = []
+    with timed("simulate", timings):
+        sim = simulate(out, preset, seed=seed, overwrite=True, progress=progress)
     session = load_session(out)
     stages = ["simulate", "load session"]
     gt = session.config.groundtruth
     tasks = read_json(session.path(gt.events))["tasks"] if gt and gt.events else []
-    result = DemoResult(out, sim, tasks, stages)
+    result = DemoResult(out, sim, tasks, stages, timings=timings)
     # the pipeline as 'agrumi run' runs it (stages.STAGES), each stage recorded
-    from .stages import ORDER, run_if_needed
+    from .stages import ORDER, handed_over, run_if_needed
 
     results = {}
     for name in ORDER:
-        r, skipped, _ = run_if_needed(name, out, force=True, progress=progress)
+        with timed(name, timings):
+            r, skipped, _ = run_if_needed(name, out, force=True, progress=progress, handover=handed_over(name, results))
         if skipped is None:
             results[name] = r
             stages.append(name)
+        else:
+            timings.pop()
     result.segments = results["segment"]
     result.evaluation = results.get("evaluate")
     found = result.segments.tasks
@@ -76,14 +106,15 @@ def run_demo(
         result.rig_errors, result.localize_errors = _trajectory_errors(session, results["calibrate-rig"].rig, results["localize"])
     if "track" in results and gt and gt.trajectory:
         # the comparison: every method on the same inputs and clock offsets as the pipeline's track
-        from .track import METHODS, load_track_inputs, timed_inputs, track_with
+        from .track import METHODS, session_inputs, track_with
 
-        inputs, offsets = timed_inputs(load_track_inputs(out))
-        for k, method in enumerate(METHODS):
-            progress("compare methods", k, len(METHODS))
-            result.track_errors[method] = track_errors(session, results["track"] if method == "smoother" else
-                                                       track_with(inputs, offsets, method))
-        progress("compare methods", len(METHODS), len(METHODS))
+        with timed("compare methods", timings):
+            inputs, offsets = session_inputs(session)  # track's clock offsets, not a second search
+            for k, method in enumerate(METHODS):
+                progress("compare methods", k, len(METHODS))
+                result.track_errors[method] = track_errors(session, results["track"] if method == "smoother" else
+                                                           track_with(inputs, offsets, method))
+            progress("compare methods", len(METHODS), len(METHODS))
     return result
 
 
