@@ -302,3 +302,40 @@ def test_sessions_vary_over_seeds_as_docs_simulator_says():
     assert peaks.min() < 4.5 and peaks.max() > 7.5, peaks
     assert min(gains) < 0.75 and max(gains) > 1.2, gains
     assert len(set(tags)) >= 2, tags  # tag sizes follow the distance
+
+
+def test_videos_are_byte_identical_whatever_the_number_of_workers(tmp_path):
+    """Each frame is seeded by its index and each video is encoded on one
+    thread in frame order, so one worker and two give the same files (a
+    short piece of every video of a quick session)."""
+    import hashlib
+
+    from agrumi.camera import UMI_GOPRO_2_7K
+    from agrumi.progress import no_progress
+    from agrumi.sim import scene as sc
+    from agrumi.sim.external import ExternalRenderer
+    from agrumi.sim.motion import generate_motion
+    from agrumi.sim.onboard import OnboardRenderer
+    from agrumi.sim.presets import get_preset
+    from agrumi.sim.session import Lighting, VideoJob, _render_videos
+
+    p = get_preset("quick")
+    rng = np.random.default_rng(3)
+    scene = sc.build_scene(rng, p.n_tasks, p.external_size, p.n_external)
+    motion = generate_motion(rng, scene, p)
+    light = Lighting(0.8, 0.2, (1.0, 1.1))
+    onboard = OnboardRenderer(UMI_GOPRO_2_7K.scaled(*p.onboard_size), scene, motion, p.onboard_fps, 3, 0.2, True, light)
+    digests = []
+    for workers in (1, 2):
+        d = tmp_path / f"w{workers}"
+        d.mkdir()
+        jobs = [VideoJob("onboard", onboard, 30, d / "onboard.mp4", p.onboard_fps)]
+        for k, rig in enumerate(scene.rigs):
+            # a clock 6 s ahead: frames from the middle of the session, where the
+            # picker moves, with a blackout
+            r = ExternalRenderer(rig, scene, motion, 6.0, 3, [(6.2, 6.3)], p.external_fps, light, light.camera_gain[k])
+            jobs.append(VideoJob(rig.name, r, 15, d / f"{rig.name}.mp4", p.external_fps, 20, "ultrafast"))
+        _render_videos(jobs, no_progress, workers)
+        digests.append({f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in sorted(d.iterdir())})
+    assert len(digests[0]) == 3 and digests[0] == digests[1], digests
+
