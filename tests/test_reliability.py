@@ -94,8 +94,8 @@ def test_a_stage_killed_before_its_commit_leaves_the_last_complete_set(quick_ses
     _sentinel(out, files)
     if point == "staged":  # every file written to the staging folder, none moved yet
         rc = run_agrumi(stage, str(s), env={"AGRUMI_KILL_AT": "staged"})
-    elif stage in ("localize", "track"):  # killed in the middle of the long work (each takes 20 s or more)
-        rc = run_agrumi(stage, str(s), kill_when=_after(6.0))
+    elif stage in ("localize", "track"):  # killed in the middle of the work (about half-way: each takes 5-7 s here)
+        rc = run_agrumi(stage, str(s), kill_when=_after(2.5 if stage == "localize" else 3.5))
     else:  # in the middle of the detection, the staging folder made
         rc = run_agrumi(stage, str(s), kill_when=_staging_started(out, after_s=1.0))
     assert rc == -signal.SIGKILL

@@ -25,13 +25,14 @@ TRACK_WIDTH = 480
 #: bearings further than this from the optical axis are not tracked (deg): the
 #: image circle's edge is dark and most distorted
 MAX_OFF_AXIS_DEG = 75.0
-#: fewer tracks than this: detect new corners. LK's cost is per track and
-#: was most of segment's per-frame work: with 40 (20) instead of 120 (60) the
-#: IMU's offset from the video came out 0.17-0.81 ms off on four simulated
-#: sessions (paper seed 0, quick seeds 0, 10, 105) against 0.22-0.58 ms, in
-#: 2.8 ms a frame instead of 5.2
-MIN_TRACKS = 20
-MAX_CORNERS = 40
+#: fewer tracks than this: detect new corners. LK's cost is per track and is
+#: most of segment's per-frame work, but with 40 (20) instead of 120 (60) the
+#: video's lag behind the trajectory on the quick test session rose from
+#: under 4 ms to 4.2 (tests/test_verdict.py), and the IMU's offset from the
+#: video came out 0.17-0.81 ms off on four sessions against 0.22-0.58 ms: the
+#: accuracy was kept, at 5.2 ms a frame instead of 2.8
+MIN_TRACKS = 60
+MAX_CORNERS = 120
 #: a track that comes back further than this from where it started is dropped (px)
 FB_MAX_PX = 0.5
 
