@@ -3,10 +3,16 @@
 For each preset it measures
 - per camera, on one core: frames/s of the renderer alone (median over a
   sample of frames spread over the session) and of the H.264 encoder;
+- the encoder's floor: a run of consecutive frames of each camera (what the
+  encoder really sees: small changes between frames) encoded with the settings
+  ``simulate()`` uses, as CPU seconds per recorded second summed over the
+  session's videos. Real time on N cores needs the whole simulator under N
+  CPU seconds per recorded second, so this says how much is left for
+  rendering;
 - the whole ``simulate()`` on every core: wall time against the session's
   duration (< 1 means faster than real time).
 
-    python benchmarks/simulate.py [--presets quick paper] [--frames 60] [--repeat 1]
+    python benchmarks/simulate.py [--presets quick paper] [--frames 60] [--clip 120] [--repeat 1]
 
 It prints a Markdown table (the one in docs/benchmarks.md).
 """
@@ -63,6 +69,32 @@ def per_camera(preset_name: str, n: int, seed: int = 0) -> list[tuple[str, str, 
     return rows
 
 
+def encoder_floor(preset_name: str, clip: int, seed: int = 0) -> list[tuple[str, float, float, float]]:
+    """Per video: (camera, encode CPU s per frame, render CPU s per frame, fps), on
+    ``clip`` consecutive frames from the middle of the session, one core."""
+    p = get_preset(preset_name)
+    rng = np.random.default_rng(seed)
+    scene = sc.build_scene(rng, p.n_tasks, p.external_size, p.n_external)
+    motion = generate_motion(rng, scene, p)
+    cams = [("on-board", OnboardRenderer(UMI_GOPRO_2_7K.scaled(*p.onboard_size), scene, motion, p.onboard_fps, seed), p.onboard_fps, (18, "superfast"))]
+    for rig in scene.rigs:
+        cams.append((rig.name, ExternalRenderer(rig, scene, motion, -0.5, seed, fps=p.external_fps), p.external_fps, (20, "ultrafast")))
+    rows = []
+    for name, r, fps, (crf, enc_preset) in cams:
+        first = max(0, int(motion.duration * fps) // 2 - clip // 2)
+        t0 = time.process_time()
+        frames = [r.render(first + k) for k in range(clip)]
+        render = (time.process_time() - t0) / clip
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.process_time()
+            with VideoWriter(Path(d) / "v.mp4", r.cam.width, r.cam.height, fps, crf, enc_preset) as w:
+                for f in frames:
+                    w.write(f)
+            enc = (time.process_time() - t0) / clip
+        rows.append((name, enc, render, fps))
+    return rows
+
+
 def whole_session(preset_name: str, repeat: int, seed: int = 0) -> tuple[float, float]:
     walls = []
     for _ in range(repeat):
@@ -77,6 +109,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--presets", nargs="+", default=["quick", "paper"])
     ap.add_argument("--frames", type=int, default=60, help="frames sampled per camera")
+    ap.add_argument("--clip", type=int, default=120, help="consecutive frames per camera for the encoder's floor")
     ap.add_argument("--repeat", type=int, default=1, help="whole-session runs per preset (median)")
     a = ap.parse_args()
     cv2.setNumThreads(1)  # one core for the per-camera figures
@@ -86,6 +119,19 @@ def main() -> None:
     for p in a.presets:
         for name, res, fps_r, fps_e in per_camera(p, a.frames):
             print(f"| {p} | {name} | {res} | {fps_r:.1f} | {fps_e:.1f} |")
+    print("\n| preset | camera | encode CPU ms/frame | render CPU ms/frame | encode CPU s per recorded s | render CPU s per recorded s |")
+    print("|---|---|---|---|---|---|")
+    for p in a.presets:
+        rows = encoder_floor(p, a.clip)
+        for name, enc, ren, fps in rows:
+            print(f"| {p} | {name} | {enc * 1e3:.1f} | {ren * 1e3:.1f} | {enc * fps:.2f} | {ren * fps:.2f} |")
+        tot_e = sum(e * f for _, e, _, f in rows)
+        tot_r = sum(r * f for _, _, r, f in rows)
+        cores = len(os.sched_getaffinity(0))
+        print(f"| {p} | **all videos** | | | **{tot_e:.2f}** | **{tot_r:.2f}** |")
+        print(f"\n{p}: real time on {cores} cores allows {cores:.2f} CPU s per recorded second; the encoder alone takes "
+              f"{tot_e:.2f} ({tot_e / cores:.0%}), leaving {cores - tot_e:.2f} for rendering, which takes {tot_r:.2f} here "
+              f"({tot_r / max(cores - tot_e, 1e-9):.1f}x what is left).\n")
     print("\n| preset | session duration (s) | simulate wall time (s, all cores) | wall / duration |")
     print("|---|---|---|---|")
     for p in a.presets:
