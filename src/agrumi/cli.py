@@ -474,6 +474,44 @@ def evaluate(
 
 
 @app.command()
+def slam(
+    session: Path = typer.Argument(..., help="Session folder (or its session.yaml)."),
+    mode: str = typer.Option("mono-inertial", help="mono-inertial (UMI's mode) or mono."),
+    vocabulary: Optional[Path] = typer.Option(None, help="An ORB vocabulary in DBoW2's text format (ORB-SLAM3's ORBvoc.txt, or one from 'agrumi vocabulary'); default: ORBvoc.txt if pyorbslam3 has it, else one trained on this session (optimistic)."),
+    features: int = typer.Option(1250, min=100, help="ORB features per frame."),
+    map_first: bool = typer.Option(True, "--map-first/--no-map-first", help="As UMI: build and save a map in a first pass, then track against it in a second."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """ORB-SLAM3 over the on-board video (optional extra agrumi[slam], GPL): output/slam/camera_trajectory.csv and more."""
+    from .slam import run_slam
+
+    r = _run(quiet, run_slam, session, mode=mode, vocabulary=vocabulary, features=features, map_first=map_first)
+    for w in r.warnings:
+        err.print(f"[yellow]warning: {w}[/]")
+    if quiet:
+        return
+    for name, p in r.passes.items():
+        out.print(f"{name} pass: {p['tracked']} of {p['frames']} frames tracked ({p['tracked_fraction']:.0%}), "
+                  f"{p['maps']} map(s), {p['ms_per_frame_median']:.0f} ms a frame (median)")
+    out.print("Wrote " + ", ".join(str(x.name) for x in r.outputs))
+
+
+@app.command()
+def vocabulary(
+    sessions: list[Path] = typer.Argument(..., help="Session folders whose on-board videos to train on (not the one you will track, if you can)."),
+    output: Path = typer.Option(..., "-o", "--output", help="The vocabulary file to write (DBoW2 text, for 'agrumi slam --vocabulary')."),
+    every: float = typer.Option(0.1, callback=_positive, help="Seconds between the frames whose features are used."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Train an ORB vocabulary for ORB-SLAM3 from sessions' on-board videos (cached by content)."""
+    from .slam import train_session_vocabulary
+
+    path, info = _run(quiet, train_session_vocabulary, sessions, output, every_s=every)
+    if not quiet:
+        out.print(f"Wrote {output} (cached as {path})")
+
+
+@app.command()
 def imu(
     video: Path = typer.Argument(..., help="A GoPro MP4 with its GPMF telemetry."),
     output: Path = typer.Option(Path("imu_data.json"), "--output", "-o", help="UMI's imu_data.json."),

@@ -151,6 +151,40 @@ def session_estimates(session) -> dict[str, Trajectory]:
     return out
 
 
+def agrumi_slam_run(session) -> tuple[str, Trajectory, dict, str] | None:
+    """``agrumi slam``'s trajectory of the session, when there is one: (name,
+    tracked poses, every frame's row, mode). Its times are on the session clock."""
+    d = session.output / "slam"
+    if not (d / "camera_trajectory.csv").is_file() or not (d / "slam.json").is_file():
+        return None
+    meta = io.read_json(d / "slam.json")
+    mode = meta.get("mode", "mono") if isinstance(meta, dict) else "mono"
+    frames = io.read_umi_camera_trajectory(d / "camera_trajectory.csv")
+    if (~frames["is_lost"]).sum() < 3:
+        return None
+    return f"orbslam3-{mode}", read(d / "camera_trajectory.csv", "umi"), frames, mode
+
+
+def slam_task_figures(ref: Trajectory, est: Trajectory, run: dict, task: dict, max_diff: float) -> dict:
+    """The paper's per-task figures for ORB-SLAM3: the fraction of the task's
+    frames it tracked, and its ATE with the task aligned on its own, rigidly
+    (SE(3)) and with a scale (Sim(3)), as UMI uses one map per demonstration."""
+    f = run["frames"]
+    t = f["timestamp"] + run["offset"]
+    inside = (t >= task["start_time"]) & (t <= task["end_time"])
+    out = {"tracked_fraction": float((~f["is_lost"][inside]).mean()) if inside.any() else 0.0}
+    m = (est.t + run["offset"] >= task["start_time"]) & (est.t + run["offset"] <= task["end_time"])
+    sub = Trajectory(est.t[m], est.p[m], est.R[m])
+    for al in ("se3", "sim3"):
+        try:
+            r = compare(ref, sub, al, max_diff, run["offset"], interpolate=True)
+        except InputError:
+            out[f"task_aligned_{al}"] = {"n": 0}
+            continue
+        out[f"task_aligned_{al}"] = {"n": int(len(r["t"])), "scale": r["alignment"]["scale"], **summary(r)}
+    return out
+
+
 def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_format: str = "tum", gt_body: str | None = None,
                  T_body_cam: np.ndarray | str | None = None, gt_offset: float = 0.0, orbslam: str | Path | None = None,
                  orbslam_offset: float | None = 0.0, estimates: dict[str, tuple[str, str]] | None = None,
@@ -192,10 +226,19 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
     elif orbslam is None and not estimates:
         raise InputError(f"{session.output}: no trajectory (run 'agrumi localize' and 'agrumi track' first, "
                          "or give --orbslam / --estimate)")
+    slam_runs: dict[str, dict] = {}  # ORB-SLAM3 candidates: their frames (tracked or not) for the per-task figures
     if orbslam is not None:
         o = read(orbslam, "umi")
         off = estimate_offset(raw.t, raw.R, o.t, o.R) if orbslam_offset is None else orbslam_offset
         candidates["orbslam3"] = (o, alignment, off)
+        slam_runs["orbslam3"] = {"frames": io.read_umi_camera_trajectory(orbslam), "offset": off}
+    else:
+        own = agrumi_slam_run(session)
+        if own is not None:
+            name, traj, frames, mode = own
+            # a monocular map has no scale: only a similarity can align it
+            candidates[name] = (traj, "sim3" if mode == "mono" else ("se3" if alignment == "none" else alignment), 0.0)
+            slam_runs[name] = {"frames": frames, "offset": 0.0, "mode": mode}
     for name, (path, fmt) in (estimates or {}).items():
         candidates[name] = (read(path, fmt), alignment, 0.0)
     estimated_hand_eye = isinstance(T_body_cam, str)
@@ -212,6 +255,9 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
         # agrumi's outputs sit at the frames, the ground truth too: interpolating the reference is exact there
         res = compare(ref, tr, al, max_diff, off, interpolate=(al == "none"))
         per_task = [summary(res, (res["t"] >= t["start_time"]) & (res["t"] <= t["end_time"])) for t in tasks]
+        if name in slam_runs:
+            for t, st in zip(tasks, per_task):
+                st.update(slam_task_figures(ref, tr, slam_runs[name], t, max_diff))
         result.methods[name] = {"alignment": al, "offset_s": off, "scale": res["alignment"]["scale"], "session": summary(res),
                                 "tasks": per_task}
         result.series[name] = res

@@ -7,7 +7,9 @@
 - ``stage_files``: the stage outputs (``tag_detection.pkl``, ``rig.json``,
   ``marker_poses.csv``, ``segments.json``);
 - ``umi_files``: UMI's replay buffer and dataset plan;
+- ``slam_files``: ORB-SLAM3's settings YAML and ``agrumi slam``'s per-frame record;
 - ``lerobot_files``: LeRobotDataset v3.0;
+- ``vocabulary_files``: DBoW2's text vocabulary (ORB-SLAM3's) and its cache path;
 - ``staging``: a stage's outputs all-or-nothing (a staging folder, then renames).
 
 Readers raise ``FormatError`` (an ``AgrumiError``) with one line naming the file,
@@ -98,6 +100,21 @@ from .lerobot_files import (  # noqa: F401
     lerobot_provenance,
     lerobot_states,
     write_lerobot,
+)
+from .slam_files import (  # noqa: F401
+    SLAM_FRAME_COLUMNS,
+    read_slam_frames,
+    write_orbslam_settings,
+    write_slam_frames,
+)
+from .vocabulary_files import (  # noqa: F401
+    VOCABULARY_CACHE_VERSION,
+    cache_key,
+    cached_vocabulary_path,
+    read_dbow2_header,
+    read_dbow2_text,
+    vocabulary_cache_dir,
+    write_dbow2_text,
 )
 from .staging import (  # noqa: F401
     final_paths,

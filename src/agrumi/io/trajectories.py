@@ -63,17 +63,20 @@ def _check_finite(path: Path, a: np.ndarray, lines: np.ndarray, names: list[str]
 UMI_TRAJECTORY_COLUMNS = ["frame_idx", "timestamp", "state", "is_lost", "is_keyframe", "x", "y", "z", "q_x", "q_y", "q_z", "q_w"]
 
 
-def write_umi_camera_trajectory(path: str | Path, t_s: np.ndarray, xyz: np.ndarray, quat_xyzw: np.ndarray, lost: np.ndarray) -> None:
+def write_umi_camera_trajectory(path: str | Path, t_s: np.ndarray, xyz: np.ndarray, quat_xyzw: np.ndarray, lost: np.ndarray,
+                                state: np.ndarray | None = None) -> None:
     """UMI's ``camera_trajectory.csv``, one row per video frame, as UMI's ORB-SLAM3
     writes it: tracked rows have state 2 and is_lost ``false``; lost rows have
     state 1, is_lost ``true`` and every pose field 0 (UMI sets their q_w to 1
-    before using them). No row is a keyframe: there is no map."""
+    before using them). ``state`` gives ORB-SLAM3's own tracking state per
+    frame instead (``agrumi slam``). No row is marked a keyframe."""
     lines = [",".join(UMI_TRAJECTORY_COLUMNS)]
-    for i, (t, p, q, bad) in enumerate(zip(t_s, xyz, quat_xyzw, lost)):
+    states = np.where(lost, 1, 2) if state is None else np.asarray(state)
+    for i, (t, p, q, bad, s) in enumerate(zip(t_s, xyz, quat_xyzw, lost, states)):
         if bad:
-            lines.append(f"{i},{t:.6f},1,true,false,0,0,0,0,0,0,0")
+            lines.append(f"{i},{t:.6f},{int(s)},true,false,0,0,0,0,0,0,0")
         else:
-            lines.append(f"{i},{t:.6f},2,false,false," + ",".join(f"{v:.9f}" for v in (*p, *q)))
+            lines.append(f"{i},{t:.6f},{int(s)},false,false," + ",".join(f"{v:.9f}" for v in (*p, *q)))
     write_text(path, "\n".join(lines) + "\n")
 
 

@@ -1,0 +1,537 @@
+"""ORB-SLAM3 on the on-board video (``agrumi slam``): the paper's baseline, run
+by agrumi itself, as UMI runs it.
+
+UMI builds a map first (``02_create_map.py``: ORB-SLAM3 over a mapping video,
+the atlas saved), then localises each demonstration against it
+(``03_batch_slam.py``). With one continuous session the mapping video is the
+session itself: a first pass over the on-board video builds the map and saves
+ORB-SLAM3's atlas (settings key ``System.SaveAtlasToFile``, written at
+shutdown); a second pass loads it (``System.LoadAtlasFromFile``) and tracks
+every frame again in localisation mode (``activate_localization_mode``: no new
+keyframes, a lost frame relocalises against the map). UMI's fork has its own
+``LocalizeMonocular`` call for this; pyorbslam3 has the stock ORB-SLAM3 API,
+and these two are its way to the same effect.
+
+Each pass runs in a spawned child process: ORB-SLAM3 is C++ and can die
+(a segfault, an ``exit()`` on a bad vocabulary). The child streams every
+frame's result to the parent as it goes, so a death becomes one line saying
+where it died, and the frames it tracked are written, never lost.
+
+``pyorbslam3`` is GPL-3.0: it is imported in the child only, never by the
+rest of agrumi, and it is the optional extra ``agrumi[slam]``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import io
+from .config import Session, load_session
+from .errors import AgrumiError, InputError
+from .progress import ProgressFn, no_progress
+
+MODES = ("mono-inertial", "mono")
+DEFAULT_FEATURES = 1250
+#: ORB-SLAM3's Tracking::eTrackingState values
+STATE_NOT_INITIALIZED, STATE_OK, STATE_RECENTLY_LOST, STATE_LOST, STATE_OK_KLT = 1, 2, 3, 4, 5
+TRACKED_STATES = (STATE_OK, STATE_OK_KLT)
+OUTPUTS = ("slam/camera_trajectory.csv", "slam/slam_frames.csv", "slam/slam.json")
+#: a test hook: the child kills itself with SIGSEGV after this many frames,
+#: as ORB-SLAM3 does when it crashes (tests/test_slam.py)
+CRASH_ENV = "AGRUMI_SLAM_TEST_CRASH_AFTER"
+ATLAS_NAME = "agrumi_atlas"
+#: mapping passes tried when ORB-SLAM3 dies saving the atlas
+MAP_ATTEMPTS = 2
+
+
+class SlamError(AgrumiError):
+    """ORB-SLAM3 died or could not start; the message says where and what was kept."""
+
+
+# -- pure helpers ---------------------------------------------------------------------------
+def imu_chunks(t_imu: np.ndarray, t_frames: np.ndarray) -> np.ndarray:
+    """(N+1,) bounds: frame i gets the IMU samples ``bounds[i]:bounds[i+1]``, those
+    with times in (t_{i-1}, t_i], as ORB-SLAM3 preintegrates between frames. The
+    first frame gets those of one frame period before it: ORB-SLAM3 warns on a
+    frame with none, and dies on one after loading an atlas."""
+    hi = np.searchsorted(t_imu, t_frames, side="right")
+    dt = t_frames[1] - t_frames[0] if len(t_frames) > 1 else 0.0
+    first = np.searchsorted(t_imu, t_frames[0] - dt, side="right")
+    return np.concatenate([[min(first, hi[0])], hi])
+
+
+def map_indices(state: np.ndarray) -> np.ndarray:
+    """Which of ORB-SLAM3's maps each frame is in: a new map starts each time the
+    tracker is back to NOT_INITIALIZED after it had tracked (a reset, or a new
+    map in the atlas after a loss). Poses of different maps are in different frames."""
+    out = np.zeros(len(state), np.int64)
+    k, tracked_since = 0, False
+    for i, s in enumerate(state):
+        if s in TRACKED_STATES:
+            tracked_since = True
+        elif s == STATE_NOT_INITIALIZED and tracked_since:
+            k, tracked_since = k + 1, False
+        out[i] = k
+    return out
+
+
+@dataclass
+class PassResult:
+    """One ORB-SLAM3 pass over the video: per frame, the state, T_world_cam
+    (NaN where not tracked), tracked map points and the time of the track call."""
+
+    state: np.ndarray
+    T_wc: np.ndarray
+    n_points: np.ndarray
+    ms: np.ndarray
+    done: int = 0  # frames the child reported
+    error: str | None = None  # why the child stopped early, or None
+
+    @property
+    def tracked(self) -> np.ndarray:
+        return np.isin(self.state, TRACKED_STATES) & np.isfinite(self.T_wc[:, 0, 0])
+
+
+@dataclass(frozen=True)
+class SlamJob:
+    video: str
+    settings: str
+    vocabulary: str
+    workdir: str
+    log: str
+    trajectory: str  # where the child saves ORB-SLAM3's own trajectory (EuRoC), in workdir
+    inertial: bool
+    t_frames: np.ndarray
+    imu: np.ndarray | None  # (M, 7) rows [t, gx, gy, gz, ax, ay, az], session clock
+    T_imu_cam: np.ndarray
+    mask: np.ndarray | None  # (H, W) bool: pixels blanked (the gripper)
+    crash_after: int | None = None
+
+
+# -- the child --------------------------------------------------------------------------------
+def _child(job: SlamJob, conn) -> None:
+    """Run ORB-SLAM3 over the video, sending [(frame, state, T_wc or None,
+    points, ms), ...] batches, then ("done", info)."""
+    # ORB-SLAM3 prints a great deal to stdout: into the log, away from the user's terminal
+    fd = os.open(job.log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.chdir(job.workdir)  # the atlas is saved to and loaded from ./<name>.osa
+    import pyorbslam3 as pos
+
+    from .video import VideoReader
+
+    sensor = pos.Sensor.IMU_MONOCULAR if job.inertial else pos.Sensor.MONOCULAR
+    slam = pos.Slam(job.vocabulary, job.settings, sensor)
+    bounds = imu_chunks(job.imu[:, 0], job.t_frames) if job.inertial else None
+    batch: list = []
+    n = len(job.t_frames)
+    with VideoReader(job.video) as r:
+        for i, img in enumerate(r.frames(gray=True, threads=1)):
+            if i >= n:
+                break
+            if job.crash_after is not None and i >= job.crash_after:
+                conn.send(batch)
+                os.kill(os.getpid(), signal.SIGSEGV)
+            img = np.array(img)  # the decoder's buffer is read-only
+            if job.mask is not None:
+                img[job.mask] = 0
+            chunk = job.imu[bounds[i]:bounds[i + 1]] if job.inertial else None
+            t0 = time.perf_counter()
+            res = slam.track_monocular(img, float(job.t_frames[i]), imu=chunk)
+            ms = (time.perf_counter() - t0) * 1e3
+            T = np.asarray(res.pose_wc, float) if res.pose_valid else None
+            batch.append((i, int(res.state), T, int(res.num_tracked_points), ms))
+            if len(batch) >= 30:
+                conn.send(batch)
+                batch = []
+    conn.send(batch)
+    imu_init = bool(job.inertial and slam.time_from_imu_init() > 0)
+    conn.send(("shutdown", None))
+    time.sleep(1.0)  # let local mapping and loop closing finish the last keyframes before the atlas is saved
+    slam.shutdown()  # saves the atlas when the settings name one
+    # every frame again, relative to its keyframe after the last optimisations
+    # and merges, in the frame of the largest map (ORB-SLAM3 may die here when
+    # that map has no keyframes: the per-frame results are already sent)
+    conn.send(("saving", None))
+    info = {"imu_initialized": imu_init}
+    try:
+        slam.save_trajectory_euroc(str(Path(job.workdir) / job.trajectory))
+    except RuntimeError as e:  # pyorbslam3 turns some C++ exceptions into this
+        info["save_failed"] = f"ORB-SLAM3 could not save its trajectory ({e})"
+    conn.send(("done", info))
+    conn.close()
+
+
+def run_pass(job: SlamJob, label: str, progress: ProgressFn = no_progress) -> tuple[PassResult, dict]:
+    """One pass in a spawned child. A child that dies is a PassResult with
+    ``error`` set and the frames it sent; never an exception here."""
+    n = len(job.t_frames)
+    res = PassResult(np.zeros(n, np.int64), np.full((n, 4, 4), np.nan), np.zeros(n, np.int64), np.full(n, np.nan))
+    info: dict = {}
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(job, child), daemon=True, name=f"agrumi-orbslam3-{label}")
+    proc.start()
+    child.close()
+    stage = "tracking"
+    progress(label, 0, n)
+    try:
+        while True:
+            try:
+                msg = parent.recv()
+            except EOFError:
+                break
+            if isinstance(msg, tuple) and msg[0] in ("shutdown", "saving"):
+                stage = msg[0]
+                continue
+            if isinstance(msg, tuple) and msg[0] == "done":
+                info = msg[1]
+                break
+            for i, s, T, pts, ms in msg:
+                res.state[i], res.n_points[i], res.ms[i] = s, pts, ms
+                if T is not None:
+                    res.T_wc[i] = T
+                res.done = i + 1
+            progress(label, res.done, n)
+    finally:
+        proc.join(timeout=60)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+        parent.close()
+    if not info:
+        code = proc.exitcode
+        how = f"signal {-code} ({signal.Signals(-code).name})" if code is not None and code < 0 else f"exit code {code}"
+        where = {"shutdown": "while shutting down (saving the atlas)", "saving": "while saving its trajectory",
+                 "tracking": f"at frame {res.done} of {n}"}[stage]
+        msg = f"ORB-SLAM3 died in the {label} pass {where}, {how}"
+        last = _last_line(Path(job.log))
+        if last:
+            msg += f" (its last words: '{last}')"
+        if stage == "saving":
+            info = {"save_failed": msg}  # every frame was reported: the tracking poses stand
+        else:
+            res.error = f"{msg}; its log: {job.log}"
+    saved = Path(job.workdir) / job.trajectory
+    if saved.is_file():
+        info["saved_poses"] = use_saved_trajectory(res, saved, job.t_frames, job.T_imu_cam if job.inertial else None)
+    return res, info
+
+
+def _last_line(log: Path) -> str:
+    try:
+        lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    return lines[-1][:200] if lines else ""
+
+
+def use_saved_trajectory(res: PassResult, path: Path, t_frames: np.ndarray, T_imu_cam: np.ndarray | None) -> int:
+    """Replace the tracking-time poses with ORB-SLAM3's saved trajectory (EuRoC:
+    ``t_ns x y z qx qy qz qw``, the camera, or with an IMU the body, in the
+    largest map after every optimisation and merge). Frames not in it (lost, or
+    in another map) are no longer tracked: their poses are in another frame."""
+    from scipy.spatial.transform import Rotation
+
+    rows = []
+    for line in path.read_text().splitlines():
+        f = line.replace(",", " ").split()
+        if len(f) == 8 and not line.startswith("#"):
+            rows.append([float(v) for v in f])
+    if not rows:
+        return 0
+    a = np.array(rows)
+    t = a[:, 0] * 1e-9
+    i = np.searchsorted(t_frames, t)
+    i = np.clip(i, 0, len(t_frames) - 1)
+    j = np.clip(i - 1, 0, len(t_frames) - 1)
+    i = np.where(np.abs(t_frames[j] - t) < np.abs(t_frames[i] - t), j, i)
+    keep = np.abs(t_frames[i] - t) < 1e-4
+    T = np.tile(np.eye(4), (int(keep.sum()), 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(a[keep, 4:8]).as_matrix()
+    T[:, :3, 3] = a[keep, 1:4]
+    if T_imu_cam is not None:
+        T = T @ T_imu_cam  # T_world_body T_body_cam
+    res.T_wc[:] = np.nan
+    res.T_wc[i[keep]] = T
+    return int(keep.sum())
+
+
+# -- the vocabulary -----------------------------------------------------------------------------
+#: the training's parameters (k, L as DBoW2's ORBvoc.txt; frames and features
+#: enough for ~10^5 descriptors, which trains in seconds)
+VOCAB_PARAMS = {"k": 10, "levels": 5, "every_s": 0.1, "n_features": 1000, "seed": 0}
+
+
+def official_vocabulary() -> Path | None:
+    """ORB-SLAM3's ORBvoc.txt where pyorbslam3 keeps it ($PYORBSLAM3_VOCAB or its
+    cache), without downloading it."""
+    try:
+        from pyorbslam3 import vocabulary_path
+
+        return Path(vocabulary_path(download=False))
+    except (ImportError, FileNotFoundError):
+        return None
+
+
+def train_vocabulary_from_videos(videos: list[tuple[Path, list]], out: Path | None = None, progress: ProgressFn = no_progress,
+                                 **params) -> tuple[Path, dict]:
+    """A DBoW2 vocabulary from the ORB features of ``videos`` ([(video,
+    mask_polygons)]: the gripper blanked, as ORB-SLAM3 sees it), every
+    ``every_s`` seconds. Cached by content (the videos' bytes and the
+    parameters): training the same videos again reads the cache. Returns (path,
+    info); with ``out`` the vocabulary is also written there."""
+    from . import vocabulary as vb
+    from .segment import mask_image
+    from .stages import sha256_file
+    from .video import VideoReader
+
+    p = {**VOCAB_PARAMS, **params}
+    hashes = [sha256_file(Path(v)) for v, _ in videos]
+    cached = io.cached_vocabulary_path(io.cache_key(hashes, p))
+    info = {"source": "trained", "trained_on": [str(v) for v, _ in videos], "parameters": p, "cache": str(cached)}
+    if not cached.is_file():
+        descs, images = [], []
+        for vi, (video, polygons) in enumerate(videos):
+            with VideoReader(video) as r:
+                step = max(1, int(round(p["every_s"] * r.fps)))
+                mask = mask_image(r.width, r.height, polygons)
+                total = r.n_frames
+                for i, img in enumerate(r.frames(gray=True)):
+                    if i % step:
+                        continue
+                    d = vb.orb_descriptors(np.asarray(img), p["n_features"], mask)
+                    descs.append(d)
+                    images.append(np.full(len(d), len(images)))
+                    progress(f"vocabulary: features {vi + 1}/{len(videos)}", i + 1, total)
+        if not descs or sum(len(d) for d in descs) < p["k"] ** 2:
+            raise InputError(f"{videos[0][0]}: too few ORB features to train a vocabulary "
+                             f"({sum(len(d) for d in descs)}; expected at least {p['k'] ** 2})")
+        progress("vocabulary: training", 0, 1)
+        voc = vb.train_vocabulary(np.concatenate(descs), np.concatenate(images), k=p["k"], levels=p["levels"], seed=p["seed"])
+        io.make_dirs(cached.parent, "vocabulary cache")
+        io.write_dbow2_text(cached, voc)
+        progress("vocabulary: training", 1, 1)
+    if out is not None:
+        io.write_text(out, cached.read_text())
+    return cached, info
+
+
+def train_session_vocabulary(sessions: list[str | Path], out: str | Path, progress: ProgressFn = no_progress,
+                             **params) -> tuple[Path, dict]:
+    """``agrumi vocabulary``: one vocabulary from several sessions' on-board videos."""
+    out = Path(out)
+    io.check_can_write(out, "vocabulary")
+    videos = []
+    for sp in sessions:
+        s = load_session(sp, needs="onboard")
+        videos.append((s.path(s.config.onboard.video), s.config.onboard.mask_polygons))
+    return train_vocabulary_from_videos(videos, out, progress, **params)
+
+
+def resolve_vocabulary(session: Session, vocabulary: str | Path | None, progress: ProgressFn = no_progress) -> tuple[Path, dict]:
+    """The vocabulary ORB-SLAM3 loads: the one given, else the official
+    ORBvoc.txt if pyorbslam3 has it, else one trained on this session's frames
+    (cached; optimistic, and said so)."""
+    if vocabulary is not None:
+        p = Path(vocabulary)
+        io.read_dbow2_header(p)  # a wrong file is one line here, not an exit() inside ORB-SLAM3
+        return p, {"source": "given", "path": str(p)}
+    off = official_vocabulary()
+    if off is not None:
+        return off, {"source": "ORBvoc.txt", "path": str(off)}
+    cfg = session.config.onboard
+    path, info = train_vocabulary_from_videos([(session.path(cfg.video), cfg.mask_polygons)], progress=progress)
+    return path, {**info, "path": str(path), "trained_on_this_session": True}
+
+
+# -- the session ------------------------------------------------------------------------------
+@dataclass
+class SlamResult:
+    mode: str
+    passes: dict[str, dict] = field(default_factory=dict)
+    outputs: list[Path] = field(default_factory=list)
+    tracked_fraction: float = 0.0
+    map_resets: int = 0
+    ms_per_frame: float = float("nan")
+    warnings: list[str] = field(default_factory=list)
+
+
+def slam_mask(session: Session, width: int, height: int) -> np.ndarray | None:
+    """(H, W) bool, the pixels blanked before ORB-SLAM3 sees them (pyorbslam3
+    takes no mask): the session's mask polygons, the gripper housing. Masking
+    the fingers' box as well (what agrumi's optical flow leaves out) was
+    tried: its black polygon, large and with corners fixed in the image, left
+    26 % of the paper session tracked against 97 % without it."""
+    from .segment import mask_image
+
+    m = mask_image(width, height, session.config.onboard.mask_polygons)
+    return None if m is None else m > 0
+
+
+def imu_offset(session: Session) -> tuple[float, str]:
+    """o_imu (IMU time - session time) for ORB-SLAM3's IMU: agrumi's own estimate
+    from ``agrumi track`` when its record is current, else the session.yaml prior."""
+    from .track import recorded_offsets
+
+    rec = recorded_offsets(session)
+    if rec is not None:
+        return float(rec[0]["imu"]["time_offset_s"]), "agrumi track (output/time_offsets.json)"
+    return float(session.config.onboard.imu.time_offset_s), "session.yaml onboard.imu.time_offset_s (run 'agrumi track' first for agrumi's estimate)"
+
+
+def _imu_rows(session: Session, offset: float) -> np.ndarray:
+    from .track import load_imu
+
+    imu = load_imu(session, 0.1)
+    return np.column_stack([imu.t - offset, imu.gyro, imu.accel])
+
+
+def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: str | Path | None = None,
+             features: int = DEFAULT_FEATURES, map_first: bool = True, progress: ProgressFn = no_progress) -> SlamResult:
+    """ORB-SLAM3 over the session's on-board video, into ``output/slam/``:
+    UMI's ``camera_trajectory.csv`` (from the localisation pass, or the only
+    pass with ``map_first`` False), ``slam_frames.csv`` (per frame: state,
+    map, points, time) and ``slam.json`` (the settings used, per pass the
+    tracked fraction, the map resets, the time per frame, and any crash)."""
+    from .video import VideoReader
+
+    if mode not in MODES:
+        raise InputError(f"--mode: '{mode}' is not one of {', '.join(MODES)}")
+    if features < 100:
+        raise InputError(f"--features must be at least 100, got {features}")
+    try:
+        import pyorbslam3  # noqa: F401  (only to say clearly that the extra is missing)
+    except ImportError:
+        raise InputError("agrumi slam needs ORB-SLAM3's Python bindings (GPL-3.0): pip install 'agrumi[slam]'") from None
+    session = load_session(session_path)
+    out = session.output / "slam"
+    io.check_can_write(out, "output", folder=True)
+    cfg = session.config.onboard
+    video = session.path(cfg.video)
+    with VideoReader(video) as r:
+        width, height, fps, n = r.width, r.height, r.fps, r.n_frames
+    cam = session.onboard_camera(width, height)
+    t_frames = np.arange(n) / fps
+    inertial = mode == "mono-inertial"
+    result = SlamResult(mode)
+    offset, offset_source = imu_offset(session)
+    imu = _imu_rows(session, offset) if inertial else None
+    if inertial and (imu[0, 0] > t_frames[0] + 1.0 or imu[-1, 0] < t_frames[-1] - 1.0):
+        raise InputError(f"{session.path(cfg.imu.path)}: the IMU covers {imu[0, 0]:.2f}-{imu[-1, 0]:.2f} s of session time, "
+                         f"expected the video's 0-{t_frames[-1]:.2f} s")
+    voc, voc_info = resolve_vocabulary(session, vocabulary, progress)
+    if voc_info.get("trained_on_this_session"):
+        result.warnings.append("the vocabulary was trained on this session's own video: ORB-SLAM3's place recognition "
+                               "is optimistic here (give --vocabulary, or train one on other sessions)")
+    mask = slam_mask(session, width, height)
+    noise = cfg.imu.noise
+    T_imu_cam = cfg.imu.T_imu_cam.as_matrix()
+    with tempfile.TemporaryDirectory(prefix="agrumi-slam-") as work:
+        work = Path(work)
+
+        def settings(name: str, save: str | None, load: str | None) -> str:
+            p = work / f"{name}.yaml"
+            io.write_orbslam_settings(p, width=width, height=height, fps=fps, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
+                                      k=tuple(cam.k), T_imu_cam=T_imu_cam, gyro_noise=noise.gyro_noise_density,
+                                      accel_noise=noise.accel_noise_density, gyro_walk=noise.gyro_random_walk,
+                                      accel_walk=noise.accel_random_walk, imu_rate_hz=cfg.imu.rate_hz, n_features=features,
+                                      save_atlas=save, load_atlas=load)
+            return str(p)
+
+        def job(name: str, save: str | None, load: str | None) -> SlamJob:
+            crash = os.environ.get(CRASH_ENV)
+            return SlamJob(str(video), settings(name, save, load), str(voc), str(work), str(work / f"{name}.log"),
+                           f"{name}_trajectory.txt", inertial, t_frames, imu, T_imu_cam, mask, int(crash) if crash else None)
+
+        passes: dict[str, PassResult] = {}
+        infos: dict[str, dict] = {}
+        if map_first:
+            atlas = work / f"{ATLAS_NAME}.osa"
+            for attempt in range(MAP_ATTEMPTS):
+                passes["map"], infos["map"] = run_pass(job("map", ATLAS_NAME, None), "slam: map", progress)
+                if passes["map"].error is None or "shutting down" not in passes["map"].error:
+                    break
+                # ORB-SLAM3 sometimes dies saving its atlas (threads still at work
+                # on the map); a run is not deterministic, so a second one usually saves
+                result.warnings.append(f"{passes['map'].error.split(';')[0]}; mapping again")
+                if attempt + 1 < MAP_ATTEMPTS:
+                    passes.pop("map")
+            if passes["map"].error is None and atlas.is_file():
+                passes["localize"], infos["localize"] = run_pass(job("localize", None, ATLAS_NAME), "slam: localize", progress)
+            elif passes["map"].error is None:
+                result.warnings.append("ORB-SLAM3 saved no atlas after the mapping pass; the trajectory is the mapping pass's")
+        else:
+            passes["track"], infos["track"] = run_pass(job("track", None, None), "slam: track", progress)
+        for name, inf in infos.items():
+            if inf.get("save_failed"):
+                result.warnings.append(f"{inf['save_failed']}: the {name} pass's poses are those of tracking time")
+        final_name = "localize" if "localize" in passes else next(reversed(passes))
+        final = passes[final_name]
+        logs = {name: (work / f"{name}.log").read_text(errors="replace") for name in passes if (work / f"{name}.log").is_file()}
+        result.passes = {name: {**pass_summary(p), "imu_initialized": infos[name].get("imu_initialized"),
+                                "poses_from": "saved trajectory" if infos[name].get("saved_poses") else "tracking"}
+                         for name, p in passes.items()}
+        result.tracked_fraction = result.passes[final_name]["tracked_fraction"]
+        result.map_resets = result.passes[final_name]["map_resets"]
+        result.ms_per_frame = result.passes[final_name]["ms_per_frame_median"]
+        meta = {"mode": mode, "map_first": map_first, "trajectory_from": final_name, "features": features,
+                "vocabulary": voc_info, "imu_time_offset_s": offset if inertial else None,
+                "imu_time_offset_source": offset_source if inertial else None, "mask_polygons": len(cfg.mask_polygons), "masked_fraction": 0.0 if mask is None else float(mask.mean()),
+                "video": str(video), "fps": fps, "frames": n, "passes": result.passes, "warnings": result.warnings,
+                "world_frame": "ORB-SLAM3's: the first keyframe of each map (gravity-aligned once the IMU is initialised); "
+                               "align it to compare (agrumi evaluate does, per task)"}
+        crashed = [p for p in passes.values() if p.error]
+        with io.staged_outputs(session.output, "slam", owned=("slam",)) as stage:
+            d = stage / "slam"
+            d.mkdir()
+            paths = [d / "camera_trajectory.csv", d / "slam_frames.csv", d / "slam.json"]
+            write_pass(paths[0], paths[1], t_frames, final)
+            io.write_json(paths[2], meta)
+            for name, text in logs.items():
+                io.write_text(d / f"orbslam3_{name}.log", text)
+                paths.append(d / f"orbslam3_{name}.log")
+        result.outputs = io.final_paths(stage, session.output, paths)
+    if crashed:
+        e = crashed[0]
+        raise SlamError(f"{_rename_log(e.error, work, out)}; the {final.done} frames it reported are in "
+                        f"{out / 'camera_trajectory.csv'} ({final.tracked.sum()} tracked)")
+    return result
+
+
+def _rename_log(msg: str, work: Path, out: Path) -> str:
+    """The child's log as the user finds it: work/NAME.log is output/slam/orbslam3_NAME.log."""
+    import re
+
+    return re.sub(re.escape(str(work)) + r"/(\w+)\.log", lambda m: str(out / f"orbslam3_{m.group(1)}.log"), msg)
+
+
+def pass_summary(p: PassResult) -> dict:
+    n = len(p.state)
+    maps = map_indices(p.state)
+    ms = p.ms[np.isfinite(p.ms)]
+    return {"frames": n, "frames_reported": p.done, "tracked": int(p.tracked.sum()),
+            "tracked_fraction": float(p.tracked.sum() / n) if n else 0.0, "maps": int(maps.max() + 1) if n else 0,
+            "map_resets": int(maps.max()) if n else 0, "ms_per_frame_median": float(np.median(ms)) if len(ms) else float("nan"),
+            "ms_per_frame_p90": float(np.percentile(ms, 90)) if len(ms) else float("nan"), "error": p.error}
+
+
+def write_pass(traj_path: Path, frames_path: Path, t_frames: np.ndarray, p: PassResult) -> None:
+    from scipy.spatial.transform import Rotation
+
+    ok = p.tracked
+    xyz = np.where(ok[:, None], p.T_wc[:, :3, 3], 0.0)
+    q = np.zeros((len(ok), 4))
+    if ok.any():
+        q[ok] = Rotation.from_matrix(p.T_wc[ok, :3, :3]).as_quat()
+    io.write_umi_camera_trajectory(traj_path, t_frames, xyz, q, ~ok, state=np.where(ok, p.state, np.maximum(p.state, 1)))
+    io.write_slam_frames(frames_path, t_frames, p.state, ok, map_indices(p.state), p.n_points, np.nan_to_num(p.ms, nan=-1.0))

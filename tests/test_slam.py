@@ -1,0 +1,157 @@
+"""agrumi slam: ORB-SLAM3 in a child process, its inputs (IMU chunks, the mask,
+the settings) and its outputs, checked with numbers; the run itself needs
+the optional extra (pyorbslam3, GPL) and is skipped without it."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from agrumi import io
+from agrumi.slam import (STATE_LOST, STATE_NOT_INITIALIZED, STATE_OK, STATE_RECENTLY_LOST, PassResult, imu_chunks, map_indices,
+                         slam_mask, use_saved_trajectory)
+
+HAS_ORBSLAM3 = importlib.util.find_spec("pyorbslam3") is not None
+needs_orbslam3 = pytest.mark.skipif(not HAS_ORBSLAM3, reason="pyorbslam3 (agrumi[slam]) not installed")
+
+
+def test_imu_chunks_give_each_frame_the_samples_since_the_previous_one():
+    t_imu = np.arange(0, 1.0, 1 / 200)  # 200 Hz
+    t_frames = np.arange(0, 0.9, 1 / 60)
+    b = imu_chunks(t_imu, t_frames)
+    assert len(b) == len(t_frames) + 1
+    for i in range(1, len(t_frames)):
+        chunk = t_imu[b[i]:b[i + 1]]
+        assert np.all(chunk > t_frames[i - 1]) and np.all(chunk <= t_frames[i] + 1e-12)
+        assert 3 <= len(chunk) <= 4  # 200 / 60 samples a frame
+    # the first frame gets the period before it (ORB-SLAM3 dies on none after loading an atlas)
+    t_imu2 = np.arange(-0.1, 1.0, 1 / 200)
+    b2 = imu_chunks(t_imu2, t_frames)
+    first = t_imu2[b2[0]:b2[1]]
+    assert 3 <= len(first) <= 4 and np.all(first > -1 / 60 - 1e-12) and np.all(first <= 0)
+    # every sample is given once, in order
+    assert np.all(np.diff(b2) >= 0)
+
+
+def test_map_indices_count_a_new_map_at_each_reinitialisation():
+    s = np.array([STATE_NOT_INITIALIZED] * 3 + [STATE_OK] * 4 + [STATE_RECENTLY_LOST] * 2 + [STATE_OK] * 2
+                 + [STATE_LOST, STATE_NOT_INITIALIZED, STATE_NOT_INITIALIZED, STATE_OK, STATE_NOT_INITIALIZED, STATE_OK])
+    m = map_indices(s)
+    assert m.tolist() == [0] * 12 + [1, 1, 1, 2, 2]
+
+
+def test_saved_trajectory_replaces_the_tracking_poses_and_moves_the_imu_to_the_camera(tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    n = 10
+    t_frames = np.arange(n) / 60
+    res = PassResult(np.full(n, STATE_OK), np.tile(np.eye(4), (n, 1, 1)), np.zeros(n, int), np.zeros(n))
+    rng = np.random.default_rng(0)
+    R = Rotation.random(4, random_state=1)
+    p = rng.normal(size=(4, 3))
+    rows = [f"{t * 1e9:.0f} " + " ".join(f"{v:.9f}" for v in (*pi, *qi)) for t, pi, qi in zip(t_frames[[1, 2, 5, 7]], p, R.as_quat())]
+    f = tmp_path / "traj.txt"
+    f.write_text("\n".join(rows) + "\n")
+    T_imu_cam = np.eye(4)
+    T_imu_cam[:3, :3] = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    T_imu_cam[:3, 3] = [0.01, 0.02, 0.03]
+    assert use_saved_trajectory(res, f, t_frames, T_imu_cam) == 4
+    assert res.tracked.tolist() == [i in (1, 2, 5, 7) for i in range(n)]
+    T_wb = np.tile(np.eye(4), (4, 1, 1))
+    T_wb[:, :3, :3], T_wb[:, :3, 3] = R.as_matrix(), p
+    np.testing.assert_allclose(res.T_wc[[1, 2, 5, 7]], T_wb @ T_imu_cam, atol=1e-8)
+
+
+def test_settings_are_orbslam3s_format(tmp_path):
+    from agrumi.camera import UMI_GOPRO_2_7K
+
+    cam = UMI_GOPRO_2_7K.scaled(960, 720)
+    path = tmp_path / "s.yaml"
+    io.write_orbslam_settings(path, width=960, height=720, fps=59.94, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, k=cam.k,
+                              T_imu_cam=np.eye(4), gyro_noise=1.5e-3, accel_noise=1.7e-2, gyro_walk=5e-5, accel_walk=5.5e-3,
+                              imu_rate_hz=200, n_features=1500, save_atlas="a", load_atlas="b")
+    text = path.read_text()
+    assert text.startswith("%YAML:1.0\n")
+    assert 'Camera.type: "KannalaBrandt8"' in text
+    assert "IMU.Frequency: 200.000" in text  # a real: "200" stops ORB-SLAM3 ("must be a real number")
+    assert 'System.SaveAtlasToFile: "a"' in text and 'System.LoadAtlasFromFile: "b"' in text
+    import cv2
+
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)  # OpenCV's reader, which ORB-SLAM3 uses
+    assert fs.getNode("Camera1.fx").real() == pytest.approx(cam.fx, abs=1e-6)
+    assert fs.getNode("Camera1.k4").real() == pytest.approx(cam.k[3], rel=1e-9)
+    assert fs.getNode("ORBextractor.nFeatures").real() == 1500
+    np.testing.assert_array_equal(fs.getNode("IMU.T_b_c1").mat(), np.eye(4))
+
+
+def test_the_mask_is_the_sessions_polygons(quick_session):
+    from agrumi.config import load_session
+    from agrumi.segment import mask_image
+
+    s = load_session(quick_session)
+    m = slam_mask(s, 480, 360)
+    ref = mask_image(480, 360, s.config.onboard.mask_polygons) > 0
+    assert m.shape == (360, 480) and np.array_equal(m, ref) and 0.1 < m.mean() < 0.4
+
+
+# -- ORB-SLAM3 itself ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def vocabulary_file(dropout_session, tmp_path_factory, monkeypatch_module):
+    """A vocabulary trained on another session than the one tracked: one
+    trained on the tracked video would make place recognition optimistic."""
+    from agrumi.slam import train_session_vocabulary
+
+    monkeypatch_module.setenv("AGRUMI_CACHE", str(tmp_path_factory.mktemp("cache")))
+    out = tmp_path_factory.mktemp("voc") / "voc.txt"
+    train_session_vocabulary([dropout_session], out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def monkeypatch_module():
+    mp = pytest.MonkeyPatch()
+    yield mp
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def slam_session(quick_session, pristine_output, tmp_path_factory):
+    from builders import copy_session
+
+    return copy_session(quick_session, pristine_output, tmp_path_factory.mktemp("slam") / "s")
+
+
+@needs_orbslam3
+def test_a_crash_in_orbslam3_is_one_line_and_keeps_the_frames(slam_session, vocabulary_file, monkeypatch):
+    from agrumi.slam import CRASH_ENV
+
+    monkeypatch.setenv(CRASH_ENV, "40")
+    p = subprocess.run([sys.executable, "-m", "agrumi", "slam", str(slam_session), "--mode", "mono", "--no-map-first",
+                        "--vocabulary", str(vocabulary_file), "-q"], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 1
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr
+    assert "signal 11 (SIGSEGV)" in lines[0] and "at frame 40 of" in lines[0] and "camera_trajectory.csv" in lines[0]
+    assert "Traceback" not in p.stderr
+    rows = io.read_umi_camera_trajectory(slam_session / "output" / "slam" / "camera_trajectory.csv")
+    frames = io.read_slam_frames(slam_session / "output" / "slam" / "slam_frames.csv")
+    n = len(rows["frame_idx"])
+    assert n == len(frames["frame"]) and n > 40  # one row per frame of the video, those after the crash lost
+    assert np.all(frames["ms"][40:] < 0) and np.all(frames["ms"][:40] > 0)
+    meta = json.loads((slam_session / "output" / "slam" / "slam.json").read_text())
+    assert "SIGSEGV" in meta["passes"]["track"]["error"] and meta["passes"]["track"]["frames_reported"] == 40
+
+
+@needs_orbslam3
+def test_a_bad_vocabulary_is_refused_before_orbslam3_starts(slam_session, tmp_path):
+    bad = tmp_path / "voc.txt"
+    bad.write_text("10 4 0 0\n0 1 " + " ".join(["0"] * 32) + " 1.0")
+    p = subprocess.run([sys.executable, "-m", "agrumi", "slam", str(slam_session), "--vocabulary", str(bad), "-q"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1
+    assert p.stderr.strip().count("\n") == 0 and "L >= 5" in p.stderr and str(bad) in p.stderr
