@@ -89,14 +89,45 @@ def test_settings_are_orbslam3s_format(tmp_path):
     np.testing.assert_array_equal(fs.getNode("IMU.T_b_c1").mat(), np.eye(4))
 
 
-def test_the_mask_is_the_sessions_polygons(quick_session):
+def test_the_mask_hides_the_housing_the_fingers_and_what_stays_fixed_in_the_image(quick_session):
+    """What moves with the camera must not reach ORB-SLAM3: the session's
+    polygons, every finger-marker corner segment found, and features that
+    come back to the same pixel; most of the scene stays visible."""
     from agrumi.config import load_session
     from agrumi.segment import mask_image
+    from agrumi.slam import fill_masked, static_features
 
     s = load_session(quick_session)
-    m = slam_mask(s, 480, 360)
-    ref = mask_image(480, 360, s.config.onboard.mask_polygons) > 0
-    assert m.shape == (360, 480) and np.array_equal(m, ref) and 0.1 < m.mean() < 0.4
+    m, what = slam_mask(s, 480, 360)
+    assert "fingers" in what and "fixed to the camera" in what
+    assert np.all(m[mask_image(480, 360, s.config.onboard.mask_polygons) > 0])
+    dets = io.read_tag_detection_pkl(quick_session / "output" / "tag_detection.pkl")
+    ids = (s.config.gripper.left_finger.id, s.config.gripper.right_finger.id)
+    pts = np.concatenate([np.asarray(d["tag_dict"][i]["corners"]).reshape(-1, 2) for d in dets for i in ids if i in d["tag_dict"]])
+    assert len(pts) > 1000
+    px = np.clip(np.round(pts).astype(int), 0, [479, 359])
+    assert m[px[:, 1], px[:, 0]].all()
+    assert 0.2 < m.mean() < 0.45
+    # a fixed feature is found, a moving one is not: a bright square fixed in
+    # the image over a scene that moves
+    import cv2
+
+    rng = np.random.default_rng(0)
+    scene = cv2.normalize(cv2.GaussianBlur((rng.random((900, 1200)) * 255).astype(np.uint8), (0, 0), 2), None, 0, 255,
+                          cv2.NORM_MINMAX)
+    frames = []
+    for k in range(20):
+        f = scene[k * 7:k * 7 + 720, k * 11:k * 11 + 960].copy()
+        f[300:360, 400:460] = 250
+        frames.append(f)
+    st = static_features(frames, None)
+    assert st[300, 400] and st[359, 459] and st.mean() < 0.01
+    # the fill follows the scene: no edge at the mask's border
+    g = np.tile(np.linspace(0, 255, 300, dtype=np.float32), (200, 1)).astype(np.uint8)
+    mm = np.zeros((200, 300), bool)
+    mm[50:150, 100:200] = True
+    filled = fill_masked(g, mm)
+    assert np.abs(filled.astype(int) - g.astype(int))[mm].max() < 30 and np.array_equal(filled[~mm], g[~mm])
 
 
 # -- ORB-SLAM3 itself ---------------------------------------------------------------------------
@@ -138,13 +169,39 @@ def test_a_crash_in_orbslam3_is_one_line_and_keeps_the_frames(slam_session, voca
     assert len(lines) == 1, p.stderr
     assert "signal 11 (SIGSEGV)" in lines[0] and "at frame 40 of" in lines[0] and "camera_trajectory.csv" in lines[0]
     assert "Traceback" not in p.stderr
-    rows = io.read_umi_camera_trajectory(slam_session / "output" / "slam" / "camera_trajectory.csv")
-    frames = io.read_slam_frames(slam_session / "output" / "slam" / "slam_frames.csv")
+    rows = io.read_umi_camera_trajectory(slam_session / "output" / "slam-mono" / "camera_trajectory.csv")
+    frames = io.read_slam_frames(slam_session / "output" / "slam-mono" / "slam_frames.csv")
     n = len(rows["frame_idx"])
     assert n == len(frames["frame"]) and n > 40  # one row per frame of the video, those after the crash lost
     assert np.all(frames["ms"][40:] < 0) and np.all(frames["ms"][:40] > 0)
-    meta = json.loads((slam_session / "output" / "slam" / "slam.json").read_text())
+    meta = json.loads((slam_session / "output" / "slam-mono" / "slam.json").read_text())
     assert "SIGSEGV" in meta["passes"]["track"]["error"] and meta["passes"]["track"]["frames_reported"] == 40
+
+
+@needs_orbslam3
+def test_monocular_orbslam3_tracks_most_of_the_quick_session(slam_session, vocabulary_file):
+    """ORB-SLAM3 is multi-threaded and not deterministic: margins. Most frames
+    tracked, one row per frame on the session clock, and evaluate's per-task
+    figures from those rows. Its accuracy is NOT asserted here: on the quick
+    sessions ORB-SLAM3's monocular translation fails (docs/benchmarks.md,
+    "ORB-SLAM3 in the loop"); on the paper preset it is within centimetres."""
+    from agrumi.evaluate import run_evaluate
+    from agrumi.slam import run_slam
+
+    r = run_slam(slam_session, mode="mono", vocabulary=vocabulary_file, map_first=False)
+    assert r.tracked_fraction >= 0.5, r.passes
+    assert r.passes["track"]["poses_from"] == "saved trajectory"
+    t, xyz, q = io.read_tum(slam_session / "groundtruth" / "trajectory.tum")
+    d = io.read_umi_camera_trajectory(slam_session / "output" / "slam-mono" / "camera_trajectory.csv")
+    assert np.allclose(d["timestamp"], t, atol=1e-6)  # one row per frame, on the session clock
+    e = run_evaluate(slam_session)
+    m = e.methods["orbslam3-mono"]
+    assert m["alignment"] == "sim3"
+    frames = io.read_slam_frames(slam_session / "output" / "slam-mono" / "slam_frames.csv")
+    for task, st in zip(e.tasks, m["tasks"]):
+        inside = (frames["t"] >= task["start_time"]) & (frames["t"] <= task["end_time"])
+        assert st["tracked_fraction"] == pytest.approx(frames["tracked"][inside].mean())
+        assert "task_aligned_sim3" in st and "task_aligned_se3" in st
 
 
 @needs_orbslam3

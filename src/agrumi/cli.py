@@ -28,7 +28,7 @@ from rich.progress import (
 from rich.table import Table
 
 from . import __version__
-from .errors import AgrumiError
+from .errors import AgrumiError, InputError
 from .progress import ProgressFn, no_progress
 
 class _OneLineErrors(typer.core.TyperGroup):
@@ -480,12 +480,13 @@ def slam(
     vocabulary: Optional[Path] = typer.Option(None, help="An ORB vocabulary in DBoW2's text format (ORB-SLAM3's ORBvoc.txt, or one from 'agrumi vocabulary'); default: ORBvoc.txt if pyorbslam3 has it, else one trained on this session (optimistic)."),
     features: int = typer.Option(1250, min=100, help="ORB features per frame."),
     map_first: bool = typer.Option(True, "--map-first/--no-map-first", help="As UMI: build and save a map in a first pass, then track against it in a second."),
+    pace: float = typer.Option(1.0, min=0.0, help="Feed frames no faster than this many times the video's frame period (1: real time, as ORB-SLAM3 expects; 0: as fast as it goes, which can outrun its mapping)."),
     quiet: bool = QuietOpt,
 ) -> None:
-    """ORB-SLAM3 over the on-board video (optional extra agrumi[slam], GPL): output/slam/camera_trajectory.csv and more."""
+    """ORB-SLAM3 over the on-board video (optional extra agrumi[slam], GPL): output/slam-MODE/camera_trajectory.csv and more."""
     from .slam import run_slam
 
-    r = _run(quiet, run_slam, session, mode=mode, vocabulary=vocabulary, features=features, map_first=map_first)
+    r = _run(quiet, run_slam, session, mode=mode, vocabulary=vocabulary, features=features, map_first=map_first, pace=pace)
     for w in r.warnings:
         err.print(f"[yellow]warning: {w}[/]")
     if quiet:
@@ -744,12 +745,21 @@ def demo(
     out_dir: Path = typer.Argument(Path("agrumi-demo"), help="Folder for the demo session."),
     preset: str = typer.Option("paper", help="Simulator preset."),
     seed: int = typer.Option(0, help="Random seed."),
+    slam: bool = typer.Option(False, "--slam", help="Also run ORB-SLAM3 in both modes (agrumi slam; needs the optional extra agrumi[slam], GPL) and compare it per task."),
     quiet: bool = QuietOpt,
 ) -> None:
     """Simulate a session and run every pipeline stage on it."""
     from .pipeline import run_demo
 
-    r = _run(quiet, run_demo, out_dir, preset=preset, seed=seed)
+    if slam:
+        import importlib.util
+
+        if importlib.util.find_spec("pyorbslam3") is None:
+            _fail(InputError("--slam needs ORB-SLAM3's Python bindings (GPL-3.0): pip install 'agrumi[slam]'"))
+    r = _run(quiet, run_demo, out_dir, preset=preset, seed=seed, slam=slam)
+    for mode, sr in r.slam.items():
+        if isinstance(sr, str):
+            err.print(f"[yellow]warning: ORB-SLAM3 {mode}: {sr}[/]")
     if quiet:
         return
     s = r.simulation
@@ -782,6 +792,19 @@ def demo(
 
         out.print("Per task (agrumi evaluate; figures in output/figures/):")
         out.print(markdown_table(r.evaluation), markup=False, highlight=False, soft_wrap=True)
+    if r.slam and r.evaluation is not None:
+        table = Table(title="ORB-SLAM3 per task (each task aligned on its own)")
+        for col in ("mode", "task", "tracked", "ATE SE(3) (mm)", "ATE Sim(3) (mm)", "rotation Sim(3) (deg)"):
+            table.add_column(col, justify="right")
+        for name, m in r.evaluation.methods.items():
+            if not name.startswith("orbslam3"):
+                continue
+            for t, st in zip(r.evaluation.tasks, m["tasks"]):
+                se3, sim3 = st.get("task_aligned_se3", {}), st.get("task_aligned_sim3", {})
+                mm = lambda s: f"{s['translation_m']['rmse'] * 1e3:.1f}" if s.get("n") else "-"  # noqa: E731
+                table.add_row(name.removeprefix("orbslam3-"), str(t["index"]), f"{st.get('tracked_fraction', 0):.0%}", mm(se3),
+                              mm(sim3), f"{sim3['rotation_deg']['rmse']:.2f}" if sim3.get("n") else "-")
+        out.print(table)
     out.print("Stages run: " + ", ".join(r.stages))
     if r.timings:
         table = Table(title="Time per step (CPU: this process and its finished workers)")

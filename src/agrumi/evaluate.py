@@ -151,18 +151,21 @@ def session_estimates(session) -> dict[str, Trajectory]:
     return out
 
 
-def agrumi_slam_run(session) -> tuple[str, Trajectory, dict, str] | None:
-    """``agrumi slam``'s trajectory of the session, when there is one: (name,
-    tracked poses, every frame's row, mode). Its times are on the session clock."""
-    d = session.output / "slam"
-    if not (d / "camera_trajectory.csv").is_file() or not (d / "slam.json").is_file():
-        return None
-    meta = io.read_json(d / "slam.json")
-    mode = meta.get("mode", "mono") if isinstance(meta, dict) else "mono"
-    frames = io.read_umi_camera_trajectory(d / "camera_trajectory.csv")
-    if (~frames["is_lost"]).sum() < 3:
-        return None
-    return f"orbslam3-{mode}", read(d / "camera_trajectory.csv", "umi"), frames, mode
+def agrumi_slam_runs(session) -> list[tuple[str, Trajectory, dict, str]]:
+    """``agrumi slam``'s trajectories of the session, one per mode it was run in:
+    (name, tracked poses, every frame's row, mode). Times on the session clock."""
+    from .slam import MODES, output_folder
+
+    runs = []
+    for mode in MODES:
+        d = session.output / output_folder(mode)
+        if not (d / "camera_trajectory.csv").is_file() or not (d / "slam.json").is_file():
+            continue
+        frames = io.read_umi_camera_trajectory(d / "camera_trajectory.csv")
+        if (~frames["is_lost"]).sum() < 3:
+            continue  # nothing to align: its tracked fraction is in slam.json
+        runs.append((f"orbslam3-{mode}", read(d / "camera_trajectory.csv", "umi"), frames, mode))
+    return runs
 
 
 def slam_task_figures(ref: Trajectory, est: Trajectory, run: dict, task: dict, max_diff: float) -> dict:
@@ -233,9 +236,7 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
         candidates["orbslam3"] = (o, alignment, off)
         slam_runs["orbslam3"] = {"frames": io.read_umi_camera_trajectory(orbslam), "offset": off}
     else:
-        own = agrumi_slam_run(session)
-        if own is not None:
-            name, traj, frames, mode = own
+        for name, traj, frames, mode in agrumi_slam_runs(session):
             # a monocular map has no scale: only a similarity can align it
             candidates[name] = (traj, "sim3" if mode == "mono" else ("se3" if alignment == "none" else alignment), 0.0)
             slam_runs[name] = {"frames": frames, "offset": 0.0, "mode": mode}

@@ -33,6 +33,8 @@ class DemoResult:
     evaluation: object | None = None  # evaluate.EvaluationResult: per task
     #: [(step, wall s, CPU s)] in the order run; CPU includes finished worker processes
     timings: list[tuple[str, float, float]] = field(default_factory=list)
+    #: with slam: {mode: slam.SlamResult}, or {mode: the one-line error} when ORB-SLAM3 died
+    slam: dict = field(default_factory=dict)
 
 
 def _cpu_s() -> float:
@@ -61,9 +63,12 @@ def run_demo(
     out_dir: str | Path = "agrumi-demo",
     preset: str = "paper",
     seed: int = 0,
+    slam: bool = False,
     progress: ProgressFn = no_progress,
 ) -> DemoResult:
     """Simulate a ``preset`` session into ``out_dir`` and run the pipeline on it.
+    With ``slam``, ORB-SLAM3 in both modes too (``agrumi slam``, the optional
+    extra), then ``evaluate`` again to compare it per task.
 
     A folder that already holds a simulated session is replaced; any other
     non-empty folder is left alone and reported."""
@@ -93,6 +98,21 @@ def run_demo(
             stages.append(name)
         else:
             timings.pop()
+    if slam and "track" in results:
+        from .errors import AgrumiError
+        from .slam import MODES, demo_vocabulary, run_slam
+
+        with timed("slam: vocabulary", timings):
+            voc = demo_vocabulary(seed, progress)
+        for mode in MODES:
+            with timed(f"slam {mode}", timings):
+                try:
+                    result.slam[mode] = run_slam(out, mode=mode, vocabulary=voc, progress=progress)
+                except AgrumiError as e:  # a crash is a result of the comparison, not the end of the demo
+                    result.slam[mode] = str(e)
+        if "evaluate" in results:
+            with timed("evaluate with ORB-SLAM3", timings):
+                results["evaluate"], _, _ = run_if_needed("evaluate", out, force=True, progress=progress)
     result.segments = results["segment"]
     result.evaluation = results.get("evaluate")
     found = result.segments.tasks

@@ -43,7 +43,12 @@ DEFAULT_FEATURES = 1250
 #: ORB-SLAM3's Tracking::eTrackingState values
 STATE_NOT_INITIALIZED, STATE_OK, STATE_RECENTLY_LOST, STATE_LOST, STATE_OK_KLT = 1, 2, 3, 4, 5
 TRACKED_STATES = (STATE_OK, STATE_OK_KLT)
-OUTPUTS = ("slam/camera_trajectory.csv", "slam/slam_frames.csv", "slam/slam.json")
+#: each mode has its folder, so both can be compared: output/slam-mono/, output/slam-mono-inertial/
+OUTPUTS = ("camera_trajectory.csv", "slam_frames.csv", "slam.json")
+
+
+def output_folder(mode: str) -> str:
+    return f"slam-{mode}"
 #: a test hook: the child kills itself with SIGSEGV after this many frames,
 #: as ORB-SLAM3 does when it crashes (tests/test_slam.py)
 CRASH_ENV = "AGRUMI_SLAM_TEST_CRASH_AFTER"
@@ -66,6 +71,26 @@ def imu_chunks(t_imu: np.ndarray, t_frames: np.ndarray) -> np.ndarray:
     dt = t_frames[1] - t_frames[0] if len(t_frames) > 1 else 0.0
     first = np.searchsorted(t_imu, t_frames[0] - dt, side="right")
     return np.concatenate([[min(first, hi[0])], hi])
+
+
+def fill_masked(gray: np.ndarray, mask: np.ndarray, size: int = 31) -> np.ndarray:
+    """The masked pixels filled with the scene around them, blurred (a
+    normalised box filter), not blanked: a black polygon's corners are
+    features fixed in the image, which ORB-SLAM3 tracked as scene points and
+    so read the camera as still; a fill that follows the scene moves with it.
+    (Noise instead made ORB-SLAM3 die in its map initialisation.)"""
+    import cv2
+
+    keep = (~mask).astype(np.float32)
+    num = cv2.blur(gray.astype(np.float32) * keep, (size, size))
+    den = cv2.blur(keep, (size, size))
+    far = den < 1e-3  # deep inside a large mask: a wider pass reaches the scene
+    if far.any():
+        wide = (size * 5, size * 5)
+        num = np.where(far, cv2.blur(num, wide), num)
+        den = np.where(far, cv2.blur(den, wide), den)
+    fill = np.clip(num / np.maximum(den, 1e-6), 0, 255).astype(np.uint8)
+    return np.where(mask, fill, gray)
 
 
 def map_indices(state: np.ndarray) -> np.ndarray:
@@ -114,6 +139,7 @@ class SlamJob:
     T_imu_cam: np.ndarray
     mask: np.ndarray | None  # (H, W) bool: pixels blanked (the gripper)
     crash_after: int | None = None
+    frame_period_s: float = 0.0  # the least time between two frames (0: as fast as it goes)
 
 
 # -- the child --------------------------------------------------------------------------------
@@ -134,6 +160,8 @@ def _child(job: SlamJob, conn) -> None:
     bounds = imu_chunks(job.imu[:, 0], job.t_frames) if job.inertial else None
     batch: list = []
     n = len(job.t_frames)
+    t_last = time.perf_counter()
+    n_masked = 0 if job.mask is None else int(job.mask.sum())
     with VideoReader(job.video) as r:
         for i, img in enumerate(r.frames(gray=True, threads=1)):
             if i >= n:
@@ -143,11 +171,19 @@ def _child(job: SlamJob, conn) -> None:
                 os.kill(os.getpid(), signal.SIGSEGV)
             img = np.array(img)  # the decoder's buffer is read-only
             if job.mask is not None:
-                img[job.mask] = 0
+                img = fill_masked(img, job.mask)
             chunk = job.imu[bounds[i]:bounds[i + 1]] if job.inertial else None
             t0 = time.perf_counter()
             res = slam.track_monocular(img, float(job.t_frames[i]), imu=chunk)
             ms = (time.perf_counter() - t0) * 1e3
+            if job.frame_period_s > 0:
+                # ORB-SLAM3 maps in threads beside tracking and expects frames
+                # no faster than a camera gives them (its examples sleep so):
+                # frames fed faster outrun the mapping and lose the track
+                rest = job.frame_period_s - (time.perf_counter() - t_last)
+                if rest > 0:
+                    time.sleep(rest)
+            t_last = time.perf_counter()
             T = np.asarray(res.pose_wc, float) if res.pose_valid else None
             batch.append((i, int(res.state), T, int(res.num_tracked_points), ms))
             if len(batch) >= 30:
@@ -338,6 +374,28 @@ def train_session_vocabulary(sessions: list[str | Path], out: str | Path, progre
     return train_vocabulary_from_videos(videos, out, progress, **params)
 
 
+#: the simulated session whose frames train the demo's vocabulary: another
+#: session than the one tracked, kept in the cache beside the vocabularies
+DEMO_VOCABULARY_PRESET = "quick"
+
+
+def demo_vocabulary(seed: int, progress: ProgressFn = no_progress) -> Path:
+    """``agrumi demo --slam``'s vocabulary: ORBvoc.txt when pyorbslam3 has it,
+    else one trained on a quick session of another seed than the demo's,
+    simulated once into the cache."""
+    off = official_vocabulary()
+    if off is not None:
+        return off
+    from .sim.session import simulate
+
+    folder = io.vocabulary_cache_dir() / "sessions" / f"{DEMO_VOCABULARY_PRESET}-seed{seed + 1000}"
+    if not (folder / "session.yaml").is_file():
+        simulate(folder, DEMO_VOCABULARY_PRESET, seed=seed + 1000, overwrite=True, progress=progress)
+    s = load_session(folder, needs="onboard")
+    path, _ = train_vocabulary_from_videos([(s.path(s.config.onboard.video), s.config.onboard.mask_polygons)], progress=progress)
+    return path
+
+
 def resolve_vocabulary(session: Session, vocabulary: str | Path | None, progress: ProgressFn = no_progress) -> tuple[Path, dict]:
     """The vocabulary ORB-SLAM3 loads: the one given, else the official
     ORBvoc.txt if pyorbslam3 has it, else one trained on this session's frames
@@ -366,16 +424,93 @@ class SlamResult:
     warnings: list[str] = field(default_factory=list)
 
 
-def slam_mask(session: Session, width: int, height: int) -> np.ndarray | None:
+#: how much a finger marker's quad is grown about its centre to cover the finger
+#: plate it is printed on
+FINGER_GROW = 2.0
+
+
+def finger_mask(detections: list[dict], ids: tuple[int, ...], width: int, height: int, grow: float = FINGER_GROW) -> np.ndarray:
+    """(H, W) bool: every place the finger markers were seen (``agrumi segment``'s
+    tag_detection.pkl), each quad grown ``grow`` times about its centre. The
+    fingers move with the camera, sliding as the jaw opens: the union of where
+    they went is what ORB-SLAM3 must not see."""
+    import cv2
+
+    m = np.zeros((height, width), np.uint8)
+    for d in detections:
+        for i in ids:
+            tag = d["tag_dict"].get(i)
+            if tag is None:
+                continue
+            c = np.asarray(tag["corners"], float).reshape(-1, 2)
+            c = c.mean(axis=0) + grow * (c - c.mean(axis=0))
+            cv2.fillConvexPoly(m, np.round(c).astype(np.int32), 255)
+    return m > 0
+
+
+#: a feature found at the same place (within STATIC_CELL_PX) in at least
+#: STATIC_SHARE of STATIC_FRAMES frames spread over the video is fixed to the
+#: camera: the scene moves, so its features rarely come back to one pixel
+STATIC_FRAMES, STATIC_CELL_PX, STATIC_SHARE, STATIC_GROW_PX = 40, 2, 0.25, 7
+
+
+def static_features(frames: list[np.ndarray], mask: np.ndarray | None, cell: int = STATIC_CELL_PX,
+                    share: float = STATIC_SHARE, grow_px: int = STATIC_GROW_PX) -> np.ndarray:
+    """(H, W) bool: where ORB finds a feature again and again in frames spread
+    over the video, that is on something that moves with the camera: the
+    finger tips, the housing's edges, the lens' rim, corners of the mask
+    itself. ORB-SLAM3 tracks such features as if they were scene points and
+    turns the camera too little (on a quick session it turned 42 % of the true
+    angle with the fingers masked alone)."""
+    import cv2
+
+    h, w = frames[0].shape
+    orb = cv2.ORB_create(2000, 1.2, 8, 19, 0, 2, cv2.ORB_HARRIS_SCORE, 31, 20)
+    keep = None if mask is None else np.where(mask, 0, 255).astype(np.uint8)
+    counts = np.zeros((h // cell + 1, w // cell + 1), np.int32)
+    for f in frames:
+        pts = np.array([k.pt for k in orb.detect(f, keep)], float).reshape(-1, 2)
+        hit = np.zeros_like(counts, bool)
+        hit[(pts[:, 1] // cell).astype(int), (pts[:, 0] // cell).astype(int)] = True
+        counts += hit
+    static = (counts >= share * len(frames)).astype(np.uint8)
+    big = cv2.resize(static, (static.shape[1] * cell, static.shape[0] * cell), interpolation=cv2.INTER_NEAREST)[:h, :w]
+    big = cv2.dilate(big, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow_px + 1, 2 * grow_px + 1)))
+    return big > 0
+
+
+def _spread_frames(video: Path, n: int = STATIC_FRAMES) -> list[np.ndarray]:
+    from .video import VideoReader
+
+    with VideoReader(video) as r:
+        keep = set(np.linspace(0, max(r.n_frames - 1, 0), min(n, max(r.n_frames, 1))).astype(int).tolist())
+        return [np.array(img) for i, img in enumerate(r.frames(gray=True)) if i in keep]
+
+
+def slam_mask(session: Session, width: int, height: int) -> tuple[np.ndarray | None, str]:
     """(H, W) bool, the pixels blanked before ORB-SLAM3 sees them (pyorbslam3
-    takes no mask): the session's mask polygons, the gripper housing. Masking
-    the fingers' box as well (what agrumi's optical flow leaves out) was
-    tried: its black polygon, large and with corners fixed in the image, left
-    26 % of the paper session tracked against 97 % without it."""
+    takes no mask), and what they are: the session's mask polygons (the
+    housing) and everywhere the fingers went. Features on the fingers, their
+    ArUco markers above all, move with the camera and hold ORB-SLAM3's camera
+    still: unmasked, a quick session's tasks came out 250-460 mm and 160-170
+    deg off after a Sim(3) alignment. (The fingers' whole 3D box, which
+    agrumi's optical flow leaves out, blanked too much: 26 % of the paper
+    session tracked, against 97 %.)"""
     from .segment import mask_image
 
-    m = mask_image(width, height, session.config.onboard.mask_polygons)
-    return None if m is None else m > 0
+    cfg = session.config
+    m = mask_image(width, height, cfg.onboard.mask_polygons)
+    m = np.zeros((height, width), bool) if m is None else m > 0
+    pkl = session.output / "tag_detection.pkl"
+    if not pkl.is_file():
+        m |= static_features(_spread_frames(session.path(cfg.onboard.video)), m)
+        return m, ("the mask polygons and the features fixed to the camera; the fingers are not masked where they "
+                   "move (run 'agrumi segment' first)")
+    dets = io.read_tag_detection_pkl(pkl)
+    ids = (cfg.gripper.left_finger.id, cfg.gripper.right_finger.id)
+    m |= finger_mask(dets, ids, width, height)
+    m |= static_features(_spread_frames(session.path(cfg.onboard.video)), m)
+    return m, "the mask polygons, the fingers (output/tag_detection.pkl) and the features fixed to the camera"
 
 
 def imu_offset(session: Session) -> tuple[float, str]:
@@ -397,16 +532,21 @@ def _imu_rows(session: Session, offset: float) -> np.ndarray:
 
 
 def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: str | Path | None = None,
-             features: int = DEFAULT_FEATURES, map_first: bool = True, progress: ProgressFn = no_progress) -> SlamResult:
-    """ORB-SLAM3 over the session's on-board video, into ``output/slam/``:
+             features: int = DEFAULT_FEATURES, map_first: bool = True, pace: float = 1.0,
+             progress: ProgressFn = no_progress) -> SlamResult:
+    """ORB-SLAM3 over the session's on-board video, into ``output/slam-MODE/``:
     UMI's ``camera_trajectory.csv`` (from the localisation pass, or the only
     pass with ``map_first`` False), ``slam_frames.csv`` (per frame: state,
     map, points, time) and ``slam.json`` (the settings used, per pass the
-    tracked fraction, the map resets, the time per frame, and any crash)."""
+    tracked fraction, the map resets, the time per frame, and any crash).
+    ``pace``: frames are fed no faster than ``pace`` x the video's frame
+    period (1: real time, as ORB-SLAM3 is built for; 0: as fast as it goes)."""
     from .video import VideoReader
 
     if mode not in MODES:
         raise InputError(f"--mode: '{mode}' is not one of {', '.join(MODES)}")
+    if pace < 0:
+        raise InputError(f"--pace must be at least 0, got {pace}")
     if features < 100:
         raise InputError(f"--features must be at least 100, got {features}")
     try:
@@ -414,7 +554,7 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
     except ImportError:
         raise InputError("agrumi slam needs ORB-SLAM3's Python bindings (GPL-3.0): pip install 'agrumi[slam]'") from None
     session = load_session(session_path)
-    out = session.output / "slam"
+    out = session.output / output_folder(mode)
     io.check_can_write(out, "output", folder=True)
     cfg = session.config.onboard
     video = session.path(cfg.video)
@@ -433,7 +573,9 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
     if voc_info.get("trained_on_this_session"):
         result.warnings.append("the vocabulary was trained on this session's own video: ORB-SLAM3's place recognition "
                                "is optimistic here (give --vocabulary, or train one on other sessions)")
-    mask = slam_mask(session, width, height)
+    mask, mask_source = slam_mask(session, width, height)
+    if "not masked" in mask_source:
+        result.warnings.append(f"{mask_source}: ORB-SLAM3 may track them and read the camera as still")
     noise = cfg.imu.noise
     T_imu_cam = cfg.imu.T_imu_cam.as_matrix()
     with tempfile.TemporaryDirectory(prefix="agrumi-slam-") as work:
@@ -451,7 +593,8 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
         def job(name: str, save: str | None, load: str | None) -> SlamJob:
             crash = os.environ.get(CRASH_ENV)
             return SlamJob(str(video), settings(name, save, load), str(voc), str(work), str(work / f"{name}.log"),
-                           f"{name}_trajectory.txt", inertial, t_frames, imu, T_imu_cam, mask, int(crash) if crash else None)
+                           f"{name}_trajectory.txt", inertial, t_frames, imu, T_imu_cam, mask, int(crash) if crash else None,
+                           pace / fps if pace > 0 else 0.0)
 
         passes: dict[str, PassResult] = {}
         infos: dict[str, dict] = {}
@@ -484,15 +627,15 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
         result.tracked_fraction = result.passes[final_name]["tracked_fraction"]
         result.map_resets = result.passes[final_name]["map_resets"]
         result.ms_per_frame = result.passes[final_name]["ms_per_frame_median"]
-        meta = {"mode": mode, "map_first": map_first, "trajectory_from": final_name, "features": features,
+        meta = {"mode": mode, "map_first": map_first, "pace": pace, "trajectory_from": final_name, "features": features,
                 "vocabulary": voc_info, "imu_time_offset_s": offset if inertial else None,
-                "imu_time_offset_source": offset_source if inertial else None, "mask_polygons": len(cfg.mask_polygons), "masked_fraction": 0.0 if mask is None else float(mask.mean()),
+                "imu_time_offset_source": offset_source if inertial else None, "mask_polygons": len(cfg.mask_polygons), "mask": mask_source, "masked_fraction": 0.0 if mask is None else float(mask.mean()),
                 "video": str(video), "fps": fps, "frames": n, "passes": result.passes, "warnings": result.warnings,
                 "world_frame": "ORB-SLAM3's: the first keyframe of each map (gravity-aligned once the IMU is initialised); "
                                "align it to compare (agrumi evaluate does, per task)"}
         crashed = [p for p in passes.values() if p.error]
-        with io.staged_outputs(session.output, "slam", owned=("slam",)) as stage:
-            d = stage / "slam"
+        with io.staged_outputs(session.output, output_folder(mode), owned=(output_folder(mode),)) as stage:
+            d = stage / output_folder(mode)
             d.mkdir()
             paths = [d / "camera_trajectory.csv", d / "slam_frames.csv", d / "slam.json"]
             write_pass(paths[0], paths[1], t_frames, final)
@@ -509,7 +652,7 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
 
 
 def _rename_log(msg: str, work: Path, out: Path) -> str:
-    """The child's log as the user finds it: work/NAME.log is output/slam/orbslam3_NAME.log."""
+    """The child's log as the user finds it: work/NAME.log is output/slam-MODE/orbslam3_NAME.log."""
     import re
 
     return re.sub(re.escape(str(work)) + r"/(\w+)\.log", lambda m: str(out / f"orbslam3_{m.group(1)}.log"), msg)

@@ -147,7 +147,9 @@ STAGES: dict[str, Stage] = {
                                                  "tag_detection.pkl"), (),
               _track_writes(), ("onboard", "gripper", "storage_marker", "external_cameras"), _imu_media, _has_rig, _track,
               {"method": "smoother", "max_imu_gap_s": 0.1, "refine_rig": False}),
-        Stage("evaluate", ("segment", "track"), ("segments.json", "marker_poses.csv", "trajectory.tum", "time_offsets.json"), (),
+        # evaluate compares agrumi slam's trajectories too, when they are there
+        Stage("evaluate", ("segment", "track"), ("segments.json", "marker_poses.csv", "trajectory.tum", "time_offsets.json"),
+              ("slam-mono/camera_trajectory.csv", "slam-mono-inertial/camera_trajectory.csv"),
               ("evaluation.json", "figures/"), ("groundtruth",), _groundtruth_media, _has_groundtruth, _evaluate,
               {"gt": None, "gt_format": "tum", "gt_body": None, "T_body_cam": None, "gt_offset": 0.0, "orbslam": None,
                "orbslam_offset": 0.0, "estimates": {}, "alignment": "se3", "max_diff": 0.01}),

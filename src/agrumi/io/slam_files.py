@@ -11,7 +11,7 @@ import numpy as np
 from ..errors import FormatError
 from .files import read_csv, write_csv, write_text
 
-#: ``output/slam/slam_frames.csv``: one row per on-board frame of the pass that
+#: ``output/slam-MODE/slam_frames.csv``: one row per on-board frame of the pass that
 #: gave the trajectory. state is ORB-SLAM3's Tracking::eTrackingState (2 = OK),
 #: map counts the maps ORB-SLAM3 started (0 = the first), ms the time it took
 SLAM_FRAME_COLUMNS = ["frame", "t", "state", "tracked", "map", "n_points", "ms"]

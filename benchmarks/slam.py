@@ -1,0 +1,176 @@
+"""The paper's Fig. 2 comparison, per task: agrumi's methods against ORB-SLAM3
+(both modes) and the ground truth, on simulated sessions (issue 19).
+
+For each preset and seed it simulates a session and runs agrumi's pipeline
+(``pipeline.run_demo``: segment, calibrate-rig, localize, track, evaluate),
+trains an ORB vocabulary on another session (seed ``--vocabulary-seed``, the
+quick preset: a vocabulary of the tracked video would be optimistic), then
+runs ``agrumi slam`` in each mode and ``agrumi evaluate``, and prints per task:
+
+- agrumi's methods (smoother, eskf, rl, markers): ATE and rotation RMSE in the
+  world frame, no alignment;
+- ORB-SLAM3: the fraction of the task's frames tracked, its ATE with the task
+  aligned on its own (SE(3) and Sim(3)), its rotation RMSE (Sim(3)), and
+  per session the median time per frame and the map resets.
+
+    python benchmarks/slam.py [--presets quick paper] [--seeds 0] [--modes mono mono-inertial]
+                              [--vocabulary-seed 99] [--pace 1] [--keep DIR] [--json out.json]
+                              [--wind M_S] [--repeating-foliage]
+
+Needs the optional extra ``agrumi[slam]``. ORB-SLAM3 is multi-threaded and not
+deterministic: run it several times (``--seeds``) before reading a figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agrumi.evaluate import run_evaluate
+from agrumi.pipeline import run_demo
+from agrumi.sim.session import simulate
+from agrumi.slam import run_slam, train_session_vocabulary
+
+AGRUMI_METHODS = ("smoother", "eskf", "rl", "markers")
+
+
+def _mm(s: dict | None) -> str:
+    if not s or not s.get("n", 1) or "translation_m" not in s:
+        return "-"
+    return f"{s['translation_m']['rmse'] * 1e3:.1f}"
+
+
+def _deg(s: dict | None) -> str:
+    if not s or not s.get("n", 1) or "rotation_deg" not in s:
+        return "-"
+    return f"{s['rotation_deg']['rmse']:.2f}"
+
+
+def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary: Path, pace: float,
+                sim_kwargs: dict) -> dict:
+    path = root / f"{preset}-seed{seed}"
+    t0 = time.perf_counter()
+    if sim_kwargs:
+        # the options reach simulate(); the demo then runs on that session
+        simulate(path, preset, seed=seed, overwrite=True, **sim_kwargs)
+        from agrumi.stages import ORDER, handed_over, run_if_needed
+
+        results = {}
+        for name in ORDER:
+            r, _, _ = run_if_needed(name, path, force=True, handover=handed_over(name, results))
+            results[name] = r
+    else:
+        run_demo(path, preset=preset, seed=seed)
+    pipeline_s = time.perf_counter() - t0
+    out = {"preset": preset, "seed": seed, "pipeline_s": pipeline_s, "methods": {}, "slam": {}}
+    ev = json.loads((path / "output" / "evaluation.json").read_text())
+    out["tasks"] = ev["tasks"]
+    for m in AGRUMI_METHODS:
+        if m in ev["methods"]:
+            out["methods"][m] = ev["methods"][m]["tasks"]
+    for mode in modes:
+        t0 = time.perf_counter()
+        try:
+            r = run_slam(path, mode=mode, vocabulary=vocabulary, pace=pace)
+            err = None
+        except Exception as e:  # a crash is a result here: it is what ORB-SLAM3 did
+            r, err = None, str(e)
+        slam_s = time.perf_counter() - t0
+        meta = json.loads((path / "output" / f"slam-{mode}" / "slam.json").read_text())
+        final = meta["passes"][meta["trajectory_from"]]
+        row = {"error": err, "seconds": slam_s, "tracked_fraction": final["tracked_fraction"], "maps": final["maps"],
+               "ms_per_frame": final["ms_per_frame_median"], "passes": meta["passes"], "warnings": meta["warnings"]}
+        try:
+            e = run_evaluate(path)
+            name = f"orbslam3-{mode}"
+            row["tasks"] = e.methods[name]["tasks"] if name in e.methods else None
+        except Exception as ex:
+            row["tasks"], row["evaluate_error"] = None, str(ex)
+        out["slam"][mode] = row
+    return out
+
+
+def table(results: list[dict], modes: list[str]) -> str:
+    head = ["session", "task"] + [f"{m} ATE / rot" for m in AGRUMI_METHODS]
+    for mode in modes:
+        head += [f"ORB-SLAM3 {mode}: tracked", "ATE SE(3)", "ATE Sim(3) / rot"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in results:
+        for k, task in enumerate(r["tasks"]):
+            cells = [f"{r['preset']} seed {r['seed']}", str(task["index"])]
+            for m in AGRUMI_METHODS:
+                s = r["methods"].get(m, [None] * (k + 1))[k]
+                cells.append(f"{_mm(s)} / {_deg(s)}")
+            for mode in modes:
+                row = r["slam"].get(mode, {})
+                ts = (row.get("tasks") or [None] * (k + 1))[k]
+                if ts is None:
+                    cells += ["-", "-", "-"]
+                    continue
+                cells += [f"{ts['tracked_fraction']:.0%}", _mm(ts.get("task_aligned_se3")),
+                          f"{_mm(ts.get('task_aligned_sim3'))} / {_deg(ts.get('task_aligned_sim3'))}"]
+            lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("| session | mode | frames tracked | maps | ms per frame (median) | slam wall (s) | crashed |")
+    lines.append("|---|---|---|---|---|---|---|")
+    for r in results:
+        for mode in modes:
+            row = r["slam"].get(mode)
+            if row:
+                lines.append(f"| {r['preset']} seed {r['seed']} | {mode} | {row['tracked_fraction']:.0%} | {row['maps']} | "
+                             f"{row['ms_per_frame']:.0f} | {row['seconds']:.0f} | {'yes' if row['error'] else 'no'} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--presets", nargs="+", default=["quick", "paper"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--modes", nargs="+", default=["mono", "mono-inertial"])
+    ap.add_argument("--vocabulary-seed", type=int, default=99)
+    ap.add_argument("--pace", type=float, default=1.0)
+    ap.add_argument("--keep", type=Path, default=None, help="keep the sessions in this folder")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--wind", type=float, default=None)
+    ap.add_argument("--repeating-foliage", action="store_true")
+    a = ap.parse_args()
+    sim_kwargs = {}
+    if a.wind:
+        sim_kwargs["wind"] = a.wind
+    if a.repeating_foliage:
+        sim_kwargs["repeating_foliage"] = True
+    print(f"# slam benchmark: {platform.machine()}, {len(os.sched_getaffinity(0))} cores, Python {sys.version.split()[0]}, "
+          f"scene options {sim_kwargs or 'none'}\n", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = a.keep or Path(tmp)
+        root.mkdir(parents=True, exist_ok=True)
+        voc_session = root / f"vocabulary-quick-seed{a.vocabulary_seed}"
+        if not (voc_session / "session.yaml").is_file():
+            simulate(voc_session, "quick", seed=a.vocabulary_seed, overwrite=True, **sim_kwargs)
+        t0 = time.perf_counter()
+        voc = root / "vocabulary.txt"
+        train_session_vocabulary([voc_session], voc)
+        print(f"vocabulary: {time.perf_counter() - t0:.1f} s (quick seed {a.vocabulary_seed})", flush=True)
+        results = []
+        for preset in a.presets:
+            for seed in a.seeds:
+                r = one_session(root, preset, seed, a.modes, voc, a.pace, sim_kwargs)
+                results.append(r)
+                print(f"{preset} seed {seed}: done ({r['pipeline_s']:.0f} s pipeline, "
+                      + ", ".join(f"{m} {v['seconds']:.0f} s" for m, v in r["slam"].items()) + ")", flush=True)
+        print()
+        print(table(results, a.modes))
+        if a.json:
+            a.json.write_text(json.dumps(results, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
