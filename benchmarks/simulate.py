@@ -41,18 +41,23 @@ from agrumi.sim.session import simulate
 from agrumi.video import VideoWriter
 
 
-def per_camera(preset_name: str, n: int, seed: int = 0) -> list[tuple[str, str, float, float]]:
+def _cameras(preset_name: str, seed: int):
+    """(the session's duration, [(camera, renderer, fps, (crf, encoder preset))]) with simulate()'s encoder settings."""
     p = get_preset(preset_name)
     rng = np.random.default_rng(seed)
     scene = sc.build_scene(rng, p.n_tasks, p.external_size, p.n_external)
     motion = generate_motion(rng, scene, p)
     cams = [("on-board", OnboardRenderer(UMI_GOPRO_2_7K.scaled(*p.onboard_size), scene, motion, p.onboard_fps, seed), p.onboard_fps, (18, "superfast"))]
     for rig in scene.rigs:
-        r = ExternalRenderer(rig, scene, motion, -0.5, seed, fps=p.external_fps)
-        cams.append((rig.name, r, p.external_fps, (20, "ultrafast")))
+        cams.append((rig.name, ExternalRenderer(rig, scene, motion, -0.5, seed, fps=p.external_fps), p.external_fps, (20, "ultrafast")))
+    return motion.duration, cams
+
+
+def per_camera(preset_name: str, n: int, seed: int = 0) -> list[tuple[str, str, float, float]]:
+    duration, cams = _cameras(preset_name, seed)
     rows = []
     for name, r, fps, (crf, enc_preset) in cams:
-        total = int(motion.duration * fps)
+        total = int(duration * fps)
         idx = np.linspace(0, total - 1, n).astype(int)
         times, frames = [], []
         for i in idx:
@@ -72,16 +77,10 @@ def per_camera(preset_name: str, n: int, seed: int = 0) -> list[tuple[str, str, 
 def encoder_floor(preset_name: str, clip: int, seed: int = 0) -> list[tuple[str, float, float, float]]:
     """Per video: (camera, encode CPU s per frame, render CPU s per frame, fps), on
     ``clip`` consecutive frames from the middle of the session, one core."""
-    p = get_preset(preset_name)
-    rng = np.random.default_rng(seed)
-    scene = sc.build_scene(rng, p.n_tasks, p.external_size, p.n_external)
-    motion = generate_motion(rng, scene, p)
-    cams = [("on-board", OnboardRenderer(UMI_GOPRO_2_7K.scaled(*p.onboard_size), scene, motion, p.onboard_fps, seed), p.onboard_fps, (18, "superfast"))]
-    for rig in scene.rigs:
-        cams.append((rig.name, ExternalRenderer(rig, scene, motion, -0.5, seed, fps=p.external_fps), p.external_fps, (20, "ultrafast")))
+    duration, cams = _cameras(preset_name, seed)
     rows = []
     for name, r, fps, (crf, enc_preset) in cams:
-        first = max(0, int(motion.duration * fps) // 2 - clip // 2)
+        first = max(0, int(duration * fps) // 2 - clip // 2)
         t0 = time.process_time()
         frames = [r.render(first + k) for k in range(clip)]
         render = (time.process_time() - t0) / clip
