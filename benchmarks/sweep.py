@@ -20,8 +20,14 @@ share of sessions within each target, and writes everything to a JSON.
 
     python benchmarks/sweep.py [--quick 20] [--paper 10] [--variants 5] [--seed0 100]
                                [--jobs 1] [--json sweep.json] [--keep DIR [--reuse]]
+                               [--wind M_S] [--repeating-foliage]
 
-The default seeds start at 100, away from the tests' fixed seeds.
+The default seeds start at 100, away from the tests' fixed seeds. ``--wind``
+and ``--repeating-foliage`` (issue 19) render every session of the sweep with
+leaves swaying in that wind / with a repeating foliage texture; the rest of
+each session is what its seed gives without them (same layout, motion, light
+and clocks), so a sweep with and one without compare seed by seed. Their rows
+are labelled ``quick+wind3``, ``quick+repeating`` and so on.
 """
 
 from __future__ import annotations
@@ -55,8 +61,17 @@ TARGET_RMSE_M = {"paper": 0.003, "occlusion": 0.003, "quick": 0.005}
 OK_MAX_TRUE_RMSE_M = 0.01
 
 
-def run_one(variant: str, seed: int, root: Path, keep: bool, reuse: bool = False, from_stage: str = "segment") -> dict:
-    """Simulate one session, run the chain on it, score it against its truth."""
+def scene_label(scene: dict | None) -> str:
+    """The suffix of a variant's label for the scene options (``+wind3``, ``+repeating``)."""
+    scene = scene or {}
+    out = f"+wind{scene['wind']:g}" if scene.get("wind") else ""
+    return out + ("+repeating" if scene.get("repeating_foliage") else "")
+
+
+def run_one(variant: str, seed: int, root: Path, keep: bool, reuse: bool = False, from_stage: str = "segment",
+            scene: dict | None = None) -> dict:
+    """Simulate one session, run the chain on it, score it against its truth.
+    ``scene``: the simulator's scene options (``wind``, ``repeating_foliage``)."""
     from agrumi.config import load_session
     from agrumi.evaluation import rig_errors, trajectory_errors
     from agrumi.io import read_json, read_rig_json, read_tum
@@ -67,8 +82,10 @@ def run_one(variant: str, seed: int, root: Path, keep: bool, reuse: bool = False
     from agrumi.track import run_track
 
     preset, kw = VARIANTS[variant]
-    d = root / f"{variant}-{seed}"
-    row: dict = {"variant": variant, "preset": preset, "seed": seed}
+    kw = {**kw, **{k: v for k, v in (scene or {}).items() if v}}
+    label = variant + scene_label(scene)
+    d = root / f"{label}-{seed}"
+    row: dict = {"variant": label, "preset": preset, "seed": seed}
     times = {}
     try:
         t0 = time.perf_counter()
@@ -195,7 +212,8 @@ def summary(rows: list[dict]) -> str:
                "| max offset error median / p90 / worst (ms) "
                "| tasks all found | offsets within 2 ms | RMSE within target | no wrong ok | outside target but flagged |",
            "|---|---|---|---|---|---|---|---|---|---|"]
-    for variant in list(VARIANTS) + ["all"]:
+    labels = list(dict.fromkeys(r["variant"] for r in rows))
+    for variant in [v for v in VARIANTS if v in labels] + [v for v in labels if v not in VARIANTS] + ["all"]:
         rs = [r for r in rows if variant in ("all", r["variant"])]
         if not rs:
             continue
@@ -234,7 +252,10 @@ def main() -> None:
     ap.add_argument("--reuse", action="store_true", help="with --keep: sessions already simulated there are not rendered again")
     ap.add_argument("--from-stage", default="segment", choices=["segment", "calibrate-rig", "localize", "track"],
                     help="with --reuse: run the chain from this stage on, the earlier stages' outputs kept from a previous run")
+    ap.add_argument("--wind", type=float, default=0.0, help="every session with leaves swaying in this wind (m/s; 3: a gentle breeze)")
+    ap.add_argument("--repeating-foliage", action="store_true", help="every session with the foliage texture one repeated tile")
     a = ap.parse_args()
+    scene = {"wind": a.wind, "repeating_foliage": a.repeating_foliage}
     counts = {"quick": a.quick, "paper": a.paper, **{v: a.variants for v in ("occlusion", "cameras3", "dropout", "storage-occluded")}}
     jobs = [(v, a.seed0 + k) for v, n in counts.items() if a.only is None or v in a.only for k in range(n)]
     root = a.keep or Path(tempfile.mkdtemp(prefix="agrumi-sweep-"))
@@ -248,7 +269,7 @@ def main() -> None:
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         for row in pool.map(run_one, *zip(*jobs), [root] * len(jobs), [a.keep is not None] * len(jobs), [a.reuse] * len(jobs),
-                             [a.from_stage] * len(jobs)):
+                             [a.from_stage] * len(jobs), [scene] * len(jobs)):
             rows.append(row)
             print(fmt_row(row), flush=True)
             a.json.write_text(json.dumps({"rows": rows}, indent=1))

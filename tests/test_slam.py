@@ -202,6 +202,11 @@ def test_monocular_orbslam3_tracks_most_of_the_quick_session(slam_session, vocab
         inside = (frames["t"] >= task["start_time"]) & (frames["t"] <= task["end_time"])
         assert st["tracked_fraction"] == pytest.approx(frames["tracked"][inside].mean())
         assert "task_aligned_sim3" in st and "task_aligned_se3" in st
+    from agrumi.evaluate import markdown_table
+
+    table = markdown_table(e).split("frames tracked")[1]  # the per-task ORB-SLAM3 table, after agrumi's
+    for task, st in zip(e.tasks, m["tasks"]):
+        assert f"| orbslam3-mono | {task['index']} | {st['tracked_fraction']:.0%} |" in table
 
 
 @needs_orbslam3

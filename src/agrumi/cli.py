@@ -159,6 +159,8 @@ def simulate(
     cameras: Optional[int] = typer.Option(None, min=2, max=4, help="Number of external cameras (default 2, at most 4)."),
     finger_dropout: Optional[float] = typer.Option(None, min=0.0, max=1.0, help="Fraction of frames with unreadable finger markers."),
     storage_occluded: bool = typer.Option(False, "--storage-occluded", help="A leaf sways in front of the storage marker."),
+    wind: float = typer.Option(0.0, help="Wind speed at the canopy (m/s, 0-15; 3 is a gentle breeze): leaves in front of the trees sway in it. 0: a still scene."),
+    repeating_foliage: bool = typer.Option(False, "--repeating-foliage", help="The trees' foliage is one 0.5 m tile repeated, as a real row looks alike everywhere."),
     overwrite: bool = typer.Option(False, help="Replace OUT_DIR if it is not empty."),
     quiet: bool = QuietOpt,
 ) -> None:
@@ -166,7 +168,7 @@ def simulate(
     from .sim.session import simulate as run
 
     r = _run(quiet, run, out_dir, preset, seed=seed, n_tasks=tasks, n_external=cameras, finger_dropout=finger_dropout,
-             storage_occluded=storage_occluded or None, overwrite=overwrite)
+             storage_occluded=storage_occluded or None, wind=wind, repeating_foliage=repeating_foliage or None, overwrite=overwrite)
     if not quiet:
         ext = ", ".join(f"{k} {v}" for k, v in r.external_frames.items())
         out.print(f"Wrote {r.path}: {r.duration_s:.1f} s, {r.n_tasks} tasks, on-board {r.onboard_frames} frames, {ext} frames.")
@@ -792,19 +794,6 @@ def demo(
 
         out.print("Per task (agrumi evaluate; figures in output/figures/):")
         out.print(markdown_table(r.evaluation), markup=False, highlight=False, soft_wrap=True)
-    if r.slam and r.evaluation is not None:
-        table = Table(title="ORB-SLAM3 per task (each task aligned on its own)")
-        for col in ("mode", "task", "tracked", "ATE SE(3) (mm)", "ATE Sim(3) (mm)", "rotation Sim(3) (deg)"):
-            table.add_column(col, justify="right")
-        for name, m in r.evaluation.methods.items():
-            if not name.startswith("orbslam3"):
-                continue
-            for t, st in zip(r.evaluation.tasks, m["tasks"]):
-                se3, sim3 = st.get("task_aligned_se3", {}), st.get("task_aligned_sim3", {})
-                mm = lambda s: f"{s['translation_m']['rmse'] * 1e3:.1f}" if s.get("n") else "-"  # noqa: E731
-                table.add_row(name.removeprefix("orbslam3-"), str(t["index"]), f"{st.get('tracked_fraction', 0):.0%}", mm(se3),
-                              mm(sim3), f"{sim3['rotation_deg']['rmse']:.2f}" if sim3.get("n") else "-")
-        out.print(table)
     out.print("Stages run: " + ", ".join(r.stages))
     if r.timings:
         table = Table(title="Time per step (CPU: this process and its finished workers)")

@@ -290,4 +290,18 @@ def markdown_table(result: EvaluationResult) -> str:
             rp = f"{s['rpe_1s']['translation_m']['rmse'] * 1e3:.1f}" if "rpe_1s" in s else "-"
             lines.append(f"| {name} | {label} | {tr['rmse'] * 1e3:.1f} | {tr['mean'] * 1e3:.1f} | {tr['median'] * 1e3:.1f} | "
                          f"{tr['max'] * 1e3:.1f} | {rr['rmse']:.2f} | {rp} |")
+    slam = {n: m for n, m in result.methods.items() if any("tracked_fraction" in t for t in m["tasks"])}
+    if slam:
+        # the paper's ORB-SLAM3 figures: each task aligned on its own, as UMI uses one map per demonstration
+        lines += ["", "| method | task | frames tracked | ATE SE(3) RMSE (mm) | ATE Sim(3) RMSE (mm) | scale | rotation RMSE, Sim(3) (deg) |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, m in slam.items():
+            for t, s in zip(result.tasks, m["tasks"]):
+                se3, sim3 = s.get("task_aligned_se3", {}), s.get("task_aligned_sim3", {})
+
+                def mm(x: dict) -> str:
+                    return f"{x['translation_m']['rmse'] * 1e3:.1f}" if x.get("n") else "-"
+
+                lines.append(f"| {name} | {t['index']} | {s['tracked_fraction']:.0%} | {mm(se3)} | {mm(sim3)} | "
+                             + (f"{sim3['scale']:.3f} | {sim3['rotation_deg']['rmse']:.2f} |" if sim3.get("n") else "- | - |"))
     return "\n".join(lines)

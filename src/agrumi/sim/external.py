@@ -17,7 +17,7 @@ from ..geometry import invert
 from . import scene as sc
 from .motion import Motion
 from .onboard import add_sensor_noise, brightness
-from .raycast import Canvas, Rays, cast_quad, quad_shade, sky
+from .raycast import Canvas, Rays, cast_quad, displaced, quad_shade, shaded_rgba, sky
 
 
 class ExternalRenderer:
@@ -63,6 +63,9 @@ class ExternalRenderer:
         others = [q for q in self.scene.tag_quads if not q.name.endswith(str(self.rig.tag_id))]
         for q in self.scene.quads + others:
             cast_quad(canvas, rays, win, p, q, quad_shade(q))
+        if self.scene.leaves is not None:
+            # how far the static scene is along each ray: what hides a swaying leaf
+            self.background_depth = canvas.depth
         return canvas.color
 
     def _hanging_foliage(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -130,7 +133,7 @@ class ExternalRenderer:
         uv = (pc[:, :2] / np.where(ok, z, 1.0)[:, None]) * [self.K[0, 0], self.K[1, 1]] + self.K[:2, 2]
         return uv, ok
 
-    def _paint(self, img: np.ndarray, t: float) -> None:
+    def _paint(self, img: np.ndarray, t: float, leaves: list = ()) -> None:
         p, R = self.motion.camera_pose(np.array([t]))
         T_S_C = np.eye(4)
         T_S_C[:3, :3], T_S_C[:3, 3] = R[0], p[0]
@@ -153,6 +156,7 @@ class ExternalRenderer:
         elbow = T_S_C[:3, :3] @ np.array([0.04, 0.30, -0.33]) + T_S_C[:3, 3]
         items.append((np.linalg.norm(elbow - eye), "limb", (elbow, hand, 0.035, (150, 110, 90))))
         items.append((np.linalg.norm(hand - eye), "ball", (hand, 0.048, (205, 150, 125))))
+        items += [(dist, "leaf", patch) for dist, patch in leaves]
         for task in self.motion.tasks:
             a = self.scene.apples[task.apple]
             if t < task.contact_time:
@@ -163,6 +167,9 @@ class ExternalRenderer:
         for _, kind, payload in sorted(items, key=lambda x: -x[0]):
             if kind == "tex":
                 self._paint_quad(img, payload)
+            elif kind == "leaf":
+                y0, y1, x0, x1, rgb, mask = payload
+                cv2.copyTo(rgb, mask, img[y0:y1, x0:x1])
             elif kind == "flat":
                 uv, ok = self._project(payload[0])
                 if ok.all():
@@ -200,6 +207,52 @@ class ExternalRenderer:
         tex = cv2.multiply(q.texture, (shade, shade, shade, 0))
         cv2.warpPerspective(tex, Hm, (x1 - x0, y1 - y0), dst=roi, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
 
+    def _leaf_patches(self, t: float) -> list[tuple[float, tuple]]:
+        """The leaves swaying in the wind (wind.py) at session time ``t``, as
+        image patches with their masks and distances, painted with the moving
+        parts (the same for every sub-exposure: they hardly move in one)."""
+        eye = self.rig.T_S_cam[:3, 3]
+        out = []
+        for q, shade, disp in self.scene.leaves.panels(t):
+            patch = self._leaf_patch(q, shade, disp)
+            if patch is not None:
+                out.append((float(np.linalg.norm(q.corners().mean(0) - eye)), patch))
+        return out
+
+    def _leaf_patch(self, q: sc.Quad, shade: float, disp: np.ndarray) -> tuple | None:
+        """A panel of leaves (an RGBA texture, its lookups displaced by the
+        flutter) where it is nearer than the static scene: the wall just behind
+        it shows through, the crate, the stand and the tags hide it."""
+        uv, ok = self._project(q.corners())
+        if not ok.all():
+            return None
+        x0, y0 = np.maximum(np.floor(uv.min(0)).astype(int) - 1, 0)
+        x1, y1 = np.minimum(np.ceil(uv.max(0)).astype(int) + 2, [self.W, self.H])
+        if x0 >= x1 or y0 >= y1:
+            return None
+        tex = shaded_rgba(q, shade)
+        th, tw = tex.shape[:2]
+        if getattr(self, "_unit_rays", None) is None:  # made where it renders, not pickled to it
+            yy, xx = np.mgrid[0 : self.H, 0 : self.W].astype(np.float32)
+            d = np.stack([(xx - self.K[0, 2]) / self.K[0, 0], (yy - self.K[1, 2]) / self.K[1, 1], np.ones_like(xx)], -1)
+            self._unit_rays = tuple(np.ascontiguousarray(c, np.float32) for c in np.moveaxis(d / np.linalg.norm(d, axis=2, keepdims=True), 2, 0))
+        # each pixel's ray meets the panel's plane: how far, and where in its texture
+        R, o = self.T_C_S[:3, :3], self.T_C_S[:3, :3] @ q.origin + self.T_C_S[:3, 3]
+        n_C, u_C, v_C = (R @ x for x in (q.normal, q.u, q.v))
+        dx, dy, dz = (c[y0:y1, x0:x1] for c in self._unit_rays)
+        dot = lambda v: dx * np.float32(v[0]) + dy * np.float32(v[1]) + dz * np.float32(v[2])  # noqa: E731
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.float32(o @ n_C) / dot(n_C)
+        s[~np.isfinite(s)] = -1.0
+        mx = (s * dot(u_C) - np.float32(o @ u_C)) * np.float32(tw / q.su) - np.float32(0.5)
+        my = (s * dot(v_C) - np.float32(o @ v_C)) * np.float32(th / q.sv) - np.float32(0.5)
+        mx, my = displaced(disp, mx, my, tw, th)
+        rgba = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
+        m = ((rgba[..., 3] >= 128) & (s > 0) & (self.background_depth[y0:y1, x0:x1] > s)).view(np.uint8)
+        if not m.any():
+            return None
+        return (y0, y1, x0, x1, cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB), m)
+
     def _speed_px(self, t: float, exposure: float) -> float:
         pts = np.array([m.T_C_marker[:3, 3] for m in self.body])
         out = []
@@ -217,13 +270,14 @@ class ExternalRenderer:
         E = self.rig.exposure_s
         n = int(np.clip(np.ceil(self._speed_px(t, E) / 1.5), 1, 8))
         taus = [t] if n == 1 else list(t + E * (np.arange(n) / (n - 1) - 0.5))
+        leaves = self._leaf_patches(t) if self.scene.leaves is not None else []
         img = self.background.copy()
-        self._paint(img, taus[0])
+        self._paint(img, taus[0], leaves)
         if n > 1:
             acc = img.astype(np.float32)
             for tau in taus[1:]:
                 sub = self.background.copy()
-                self._paint(sub, tau)
+                self._paint(sub, tau, leaves)
                 acc += sub
             img = cv2.convertScaleAbs(acc, alpha=1.0 / n)
         img = cv2.remap(img, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

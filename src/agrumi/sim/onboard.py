@@ -116,7 +116,10 @@ class OnboardRenderer:
         T_C_S = invert(np.block([[R, p[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]]))
         full = (0, h, 0, w)
         quads = self.world_quads + ([(self._leaf(t), 0.8, False)] if self.storage_leaf else [])
-        for q, shade, big in quads:
+        quads = [(q, shade, big, None) for q, shade, big in quads]
+        if self.scene.leaves is not None:  # leaves swaying in the wind (wind.py)
+            quads += [(q, shade, False, disp) for q, shade, disp in self.scene.leaves.panels(t)]
+        for q, shade, big, disp in quads:
             win = full if big else self._window((self._outline(q) @ T_C_S[:3, :3].T) + T_C_S[:3, 3])
             if win is None:
                 continue
@@ -126,9 +129,9 @@ class OnboardRenderer:
                 win = (y0 - y0 % 2, y1 + y1 % 2, x0 - x0 % 2, x1 + x1 % 2)
                 win = (win[0], min(win[1], h - h % 2), win[2], min(win[3], w - w % 2))
                 coarse = cells.window(win[0] // 2, win[1] // 2, win[2] // 2, win[3] // 2)
-                cast_quad(canvas, None, win, p, q, shade, coarse)
+                cast_quad(canvas, None, win, p, q, shade, coarse, displace=disp)
             else:
-                cast_quad(canvas, rays.window(*win), win, p, q, shade)
+                cast_quad(canvas, rays.window(*win), win, p, q, shade, displace=disp)
         for sp, state in self.apple_states(t):
             if state == "gripper":
                 continue

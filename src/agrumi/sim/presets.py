@@ -30,6 +30,12 @@ class Preset:
     #: each external camera's distance to the workspace centre is drawn in this
     #: range (m); beyond what the ~85 deg lens resolves, the lens is longer (scene.lens_zoom)
     external_distance_m: tuple[float, float] = (1.2, 4.0)
+    #: wind speed at the canopy (m/s): a layer of leaves in front of the wall
+    #: sway in it (wind.py; 3 is a gentle breeze). 0: no such leaves, a still scene
+    wind: float = 0.0
+    #: the wall's foliage is one 0.5 m tile repeated (scene.FOLIAGE_TILE_PX),
+    #: as a real row looks alike everywhere, instead of one 4 x 3 m texture
+    repeating_foliage: bool = False
 
 
 PRESETS: dict[str, Preset] = {
@@ -50,6 +56,8 @@ def get_preset(
     n_external: int | None = None,
     finger_dropout: float | None = None,
     storage_occluded: bool | None = None,
+    wind: float | None = None,
+    repeating_foliage: bool | None = None,
 ) -> Preset:
     from ..errors import InputError
 
@@ -70,4 +78,12 @@ def get_preset(
         p = replace(p, finger_dropout=finger_dropout)
     if storage_occluded is not None:
         p = replace(p, storage_occluded=storage_occluded)
+    if wind is not None:
+        from .wind import MAX_WIND_M_S
+
+        if not 0 <= wind <= MAX_WIND_M_S:  # NaN fails too
+            raise InputError(f"--wind must be a wind speed from 0 to {MAX_WIND_M_S:g} m/s, got {wind:g}")
+        p = replace(p, wind=float(wind))
+    if repeating_foliage is not None:
+        p = replace(p, repeating_foliage=repeating_foliage)
     return p

@@ -112,13 +112,16 @@ def cast_quad(
     q: Quad,
     shade: float,
     coarse: Rays | None = None,
+    displace: np.ndarray | None = None,
 ) -> None:
     """Intersect the window's rays (from ``origin``) with a quad and write its texture.
 
     With ``coarse`` (the same window's rays at the centres of 2x2 pixel cells), the
     plane geometry is solved on that grid and interpolated: it is smooth across a
     plane, and this quarters the work for the big wall and ground planes
-    (``rays`` is then not needed).
+    (``rays`` is then not needed). ``displace``: (n, n, 2) shifts of the
+    texture lookups (texture px) on an n x n grid over the texture, added
+    interpolated (leaves fluttering in the wind, wind.py).
     """
     if coarse is not None:
         sc_, ac, bc = _intersect(coarse, origin, q)
@@ -130,6 +133,8 @@ def cast_quad(
     th, tw = tex.shape[:2]
     mx = a * np.float32(tw / q.su) - np.float32(0.5)
     my = b * np.float32(th / q.sv) - np.float32(0.5)
+    if displace is not None:
+        mx, my = displaced(displace, mx, my, tw, th)
     # The alpha channel (0 outside the texture) tells inside from outside the
     # quad, so no separate bounds test is needed.
     rgba = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
@@ -137,18 +142,29 @@ def cast_quad(
     canvas.write(win, hit, s, cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB))
 
 
+def displaced(displace: np.ndarray, mx: np.ndarray, my: np.ndarray, tw: int, th: int) -> tuple[np.ndarray, np.ndarray]:
+    """Texture lookups ``mx``, ``my`` (px of a ``tw`` x ``th`` texture) moved
+    by ``displace`` ((n, n, 2) shifts in px on an n x n grid over the texture)."""
+    n = displace.shape[0]
+    d = cv2.remap(displace, mx * np.float32((n - 1) / (tw - 1)), my * np.float32((n - 1) / (th - 1)), cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_REPLICATE)
+    return mx + d[..., 0], my + d[..., 1]
+
+
 _SHADED: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
 
 
 def shaded_rgba(q: Quad, shade: float) -> np.ndarray:
-    """The quad's texture times its shading, with an opaque alpha channel. Cached
-    by the texture's identity; the cache holds the texture too, so an id is never
+    """The quad's texture times its shading, with an opaque alpha channel (an
+    RGBA texture keeps its own: 0 is a hole, e.g. round a leaf). Cached by the
+    texture's identity; the cache holds the texture too, so an id is never
     reused while its entry lives (textures are made once, see scene.py)."""
     key = (id(q.texture), round(shade, 6))
     hit = _SHADED.get(key)
     if hit is None:
-        rgb = np.clip(q.texture.astype(np.float32) * shade, 0, 255).astype(np.uint8)
-        hit = (q.texture, np.dstack([rgb, np.full(rgb.shape[:2], 255, np.uint8)]))
+        alpha = q.texture[..., 3] if q.texture.shape[2] == 4 else np.full(q.texture.shape[:2], 255, np.uint8)
+        rgb = np.clip(q.texture[..., :3].astype(np.float32) * shade, 0, 255).astype(np.uint8)
+        hit = (q.texture, np.dstack([rgb, alpha]))
         _SHADED[key] = hit
     return hit[1]
 

@@ -148,6 +148,49 @@ def foliage_texture(rng: np.random.Generator, w: int = 2048, h: int = 1536) -> n
     return cv2.GaussianBlur(img, (0, 0), 0.8)
 
 
+#: ``repeating_foliage``: the wall's texture is this square tile repeated, 8 x 6
+#: times over the 2048 x 1536 texture of the 4 x 3 m wall (0.5 m on the wall):
+#: the same leaves and branches come back every half metre, as a real row's
+#: foliage looks alike everywhere (a trap for place recognition and matching)
+FOLIAGE_TILE_PX = 256
+FOLIAGE_TILE_M = FOLIAGE_TILE_PX * 4.0 / 2048  # the wall is 4 m over foliage_texture's 2048 px
+
+
+def foliage_tile(rng: np.random.Generator, size: int = FOLIAGE_TILE_PX) -> np.ndarray:
+    """A seamless ``size`` square of foliage_texture's look (its leaves and
+    branches per area): every leaf and branch is drawn with its wrapped copies
+    and the blur wraps round, so the tile repeats without a seam."""
+    T = size
+    img = np.zeros((T, T, 3), np.uint8)
+    img[:] = (28, 52, 22)
+    shifts = [(dx, dy) for dx in (-T, 0, T) for dy in (-T, 0, T)]
+    for _ in range(int(T * T / 260)):
+        c = (int(rng.integers(0, T)), int(rng.integers(0, T)))
+        a = int(rng.integers(6, 22))
+        g = rng.uniform(0.45, 1.25)
+        color = tuple(int(min(255, x * g)) for x in (48 + rng.integers(0, 40), 96 + rng.integers(0, 60), 30 + rng.integers(0, 25)))
+        ang = float(rng.uniform(0, 180))
+        for dx, dy in shifts:
+            cv2.ellipse(img, (c[0] + dx, c[1] + dy), (a, max(2, a // 3)), ang, 0, 360, color, -1, cv2.LINE_AA)
+    for _ in range(max(1, round(60 * T * T / (2048 * 1536)))):  # branches, as dense as foliage_texture's
+        p0 = rng.uniform([0, 0], [T, T])
+        p1 = p0 + rng.normal(0, 180, 2)
+        thick = int(rng.integers(3, 9))
+        for dx, dy in shifts:
+            cv2.line(img, (int(p0[0]) + dx, int(p0[1]) + dy), (int(p1[0]) + dx, int(p1[1]) + dy), (70, 52, 36), thick, cv2.LINE_AA)
+    m = 8
+    wrapped = np.pad(img, ((m, m), (m, m), (0, 0)), mode="wrap")
+    return np.ascontiguousarray(cv2.GaussianBlur(wrapped, (0, 0), 0.8)[m:-m, m:-m])
+
+
+def repeating_foliage_texture(tile: np.ndarray, w: int = 2048, h: int = 1536) -> np.ndarray:
+    """The wall's texture (``w`` x ``h``, a multiple of the tile) as copies of ``tile``."""
+    th, tw = tile.shape[:2]
+    if w % tw or h % th:
+        raise ValueError(f"a {tw}x{th} tile does not fill a {w}x{h} texture")
+    return np.ascontiguousarray(np.tile(tile, (h // th, w // tw, 1)))
+
+
 def ground_texture(rng: np.random.Generator, w: int = 1200, h: int = 1000) -> np.ndarray:
     base = rng.normal(0, 1, (h // 8, w // 8)).astype(np.float32)
     base = cv2.resize(cv2.GaussianBlur(base, (0, 0), 2.0), (w, h), interpolation=cv2.INTER_CUBIC)
@@ -201,6 +244,10 @@ class Scene:
     #: where the gripper's body goes (nominal points): every external camera frames them
     workspace: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     workspace_center: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    #: leaves swaying in the wind in front of the wall (wind.WindLeaves; None: a
+    #: still scene). Not in ``quads``: they move, so each renderer draws them at
+    #: every instant (wind.WindLeaves.panels(t))
+    leaves: object | None = None
 
     @property
     def T_S_W(self) -> np.ndarray:
@@ -502,15 +549,22 @@ MAX_EXTERNAL = 4
 
 
 def build_scene(rng: np.random.Generator, n_apples: int, external_size: tuple[int, int], n_external: int,
-                distance_m: tuple[float, float] = DISTANCE_M) -> Scene:
+                distance_m: tuple[float, float] = DISTANCE_M, repeating_foliage: bool = False) -> Scene:
     """The orchard, the crate, the apples and ``n_external`` cameras, each
-    ``distance_m`` from the workspace centre (drawn per camera)."""
+    ``distance_m`` from the workspace centre (drawn per camera).
+
+    ``repeating_foliage``: the wall's texture is one FOLIAGE_TILE_PX tile
+    repeated. The tile is drawn from a child of ``rng`` (``rng.spawn``), which
+    leaves ``rng``'s own draws alone: everything else in the scene (and in the
+    session) is what the same seed gives without it."""
     if n_external > MAX_EXTERNAL:
         raise ValueError(f"the simulator places at most {MAX_EXTERNAL} external cameras")
     X, Y, Z = np.eye(3)
     quads: list[Quad] = []
     # Orchard wall and ground; the row goes on, mirrored, for cameras far along it.
     foliage, ground = foliage_texture(rng), ground_texture(rng)
+    if repeating_foliage:
+        foliage = repeating_foliage_texture(foliage_tile(rng.spawn(1)[0]), foliage.shape[1], foliage.shape[0])
     quads.append(Quad(np.array([-2.0, WALL_Y, 3.0]), X, -Z, 4.0, 3.0, foliage, True, "wall"))
     quads.append(Quad(np.array([-3.0, WALL_Y, 0.0]), X, -Y, 6.0, 5.0, ground, True, "ground"))
     foliage_m, ground_m = np.ascontiguousarray(foliage[:, ::-1]), np.ascontiguousarray(ground[:, ::-1])

@@ -37,6 +37,7 @@ from .motion import (
 )
 from .onboard import OnboardRenderer
 from .presets import Preset, get_preset
+from .wind import gripper_points, wind_leaves
 
 _RENDERERS: dict = {}  # what the workers render from
 
@@ -158,13 +159,23 @@ def simulate(
     n_external: int | None = None,
     finger_dropout: float | None = None,
     storage_occluded: bool | None = None,
+    wind: float | None = None,
+    repeating_foliage: bool | None = None,
     overwrite: bool = False,
     workers: int | None = None,
     progress: ProgressFn = no_progress,
 ) -> SimulationResult:
     """Render a session into ``out_dir`` (written to a temporary folder beside it,
-    renamed at the end). The same arguments give the same files."""
-    p = preset if isinstance(preset, Preset) else get_preset(preset, n_tasks, n_external, finger_dropout, storage_occluded)
+    renamed at the end). The same arguments give the same files.
+
+    ``wind`` (m/s, 0 to 15) hangs a layer of leaves in front of the wall that
+    sway in it (wind.py); ``repeating_foliage`` repeats one 0.5 m tile over the
+    wall. Neither touches the ground truth, and neither changes anything else
+    the seed draws (layout, apples, motion, light, clocks)."""
+    if isinstance(preset, Preset):
+        p = preset
+    else:
+        p = get_preset(preset, n_tasks, n_external, finger_dropout, storage_occluded, wind, repeating_foliage)
     out = Path(out_dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
         raise InputError(f"{out}: already exists and is not empty (pass --overwrite to replace it)")
@@ -240,11 +251,29 @@ def external_frame_count(duration_s: float, clock_offset_s: float, tail_s: float
     return int(np.floor((duration_s + tail_s - clock_offset_s) * fps)) + 1
 
 
+def made_with(p: Preset, seed: int, scene: sc.Scene | None = None) -> str:
+    """How a session was made, for its session.yaml's first line: the preset
+    and seed, and the scene options when they are on (``--wind``,
+    ``--repeating-foliage``; nothing more when off, as before them)."""
+    made = f"preset {p.name}, seed {seed}"
+    if p.wind > 0:
+        leaves = getattr(scene, "leaves", None)
+        made += f", wind {p.wind:g} m/s" + (f" ({leaves.n_leaves} leaves swaying in front of the trees)" if leaves is not None else "")
+    if p.repeating_foliage:
+        made += f", repeating foliage (a {sc.FOLIAGE_TILE_M:g} m tile)"
+    return made
+
+
 def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: ProgressFn) -> SimulationResult:
     rng = np.random.default_rng(seed)
-    scene = sc.build_scene(rng, p.n_tasks, p.external_size, p.n_external, p.external_distance_m)
+    scene = sc.build_scene(rng, p.n_tasks, p.external_size, p.n_external, p.external_distance_m, p.repeating_foliage)
     clock_offsets, tails, lead = draw_timing(rng, [r.name for r in scene.rigs])
     motion = generate_motion(rng, scene, p, lead_s=lead)
+    if p.wind > 0:
+        # own generator: the wind changes nothing else the seed draws
+        t = np.arange(0.0, motion.duration, 1 / 30)
+        pc, Rc = motion.camera_pose(t)
+        scene.leaves = wind_leaves(np.random.default_rng([seed, 1900]), scene, p.wind, gripper_points(pc, Rc), pc)
     lighting = draw_lighting(rng, len(scene.rigs))
     T_W_S = invert(scene.T_S_W)
     noise = ImuNoise()
@@ -368,6 +397,6 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
         "output_dir": "output",
     }
     validate_config(cfg, root, "session.yaml")  # what we write must load
-    header = f"# agrumi session, written by agrumi {__version__} simulate (preset {p.name}, seed {seed}).\n# Fields: docs/session-format.md\n"
+    header = f"# agrumi session, written by agrumi {__version__} simulate ({made_with(p, seed, scene)}).\n# Fields: docs/session-format.md\n"
     io.write_yaml(root / "session.yaml", cfg, header)
     return SimulationResult(root, motion.duration, len(events), n_onboard, n_ext)
