@@ -15,7 +15,12 @@ runs ``agrumi slam`` in each mode and ``agrumi evaluate``, and prints per task:
 
     python benchmarks/slam.py [--presets quick paper] [--seeds 0] [--modes mono mono-inertial]
                               [--vocabulary-seed 99] [--pace 1] [--keep DIR] [--json out.json]
-                              [--wind M_S] [--repeating-foliage]
+                              [--wind M_S] [--repeating-foliage] [--no-map-first]
+                              [--sessions SESSION ...]
+
+``--sessions`` takes sessions that are already simulated and through
+``agrumi track`` (e.g. those ``benchmarks/sweep.py --keep`` leaves) instead of
+simulating new ones.
 
 Needs the optional extra ``agrumi[slam]``. ORB-SLAM3 is multi-threaded and not
 deterministic: run it several times (``--seeds``) before reading a figure.
@@ -55,10 +60,12 @@ def _deg(s: dict | None) -> str:
 
 
 def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary: Path, pace: float,
-                sim_kwargs: dict) -> dict:
-    path = root / f"{preset}-seed{seed}"
+                sim_kwargs: dict, map_first: bool = True, existing: Path | None = None) -> dict:
+    path = existing or root / f"{preset}-seed{seed}"
     t0 = time.perf_counter()
-    if sim_kwargs:
+    if existing is not None:
+        run_evaluate(path)  # agrumi's methods, on the session as it is
+    elif sim_kwargs:
         # the options reach simulate(); the demo then runs on that session
         simulate(path, preset, seed=seed, overwrite=True, **sim_kwargs)
         from agrumi.stages import ORDER, handed_over, run_if_needed
@@ -70,7 +77,7 @@ def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary
     else:
         run_demo(path, preset=preset, seed=seed)
     pipeline_s = time.perf_counter() - t0
-    out = {"preset": preset, "seed": seed, "pipeline_s": pipeline_s, "methods": {}, "slam": {}}
+    out = {"preset": preset, "seed": seed, "pipeline_s": pipeline_s, "methods": {}, "slam": {}, "existing": existing is not None}
     ev = json.loads((path / "output" / "evaluation.json").read_text())
     out["tasks"] = ev["tasks"]
     for m in AGRUMI_METHODS:
@@ -79,7 +86,7 @@ def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary
     for mode in modes:
         t0 = time.perf_counter()
         try:
-            r = run_slam(path, mode=mode, vocabulary=vocabulary, pace=pace)
+            r = run_slam(path, mode=mode, vocabulary=vocabulary, pace=pace, map_first=map_first)
             err = None
         except Exception as e:  # a crash is a result here: it is what ORB-SLAM3 did
             r, err = None, str(e)
@@ -98,6 +105,10 @@ def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary
     return out
 
 
+def _label(r: dict) -> str:
+    return r["preset"] if r.get("existing") else f"{r['preset']} seed {r['seed']}"
+
+
 def table(results: list[dict], modes: list[str]) -> str:
     head = ["session", "task"] + [f"{m} ATE / rot" for m in AGRUMI_METHODS]
     for mode in modes:
@@ -105,7 +116,7 @@ def table(results: list[dict], modes: list[str]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
         for k, task in enumerate(r["tasks"]):
-            cells = [f"{r['preset']} seed {r['seed']}", str(task["index"])]
+            cells = [_label(r), str(task["index"])]
             for m in AGRUMI_METHODS:
                 s = r["methods"].get(m, [None] * (k + 1))[k]
                 cells.append(f"{_mm(s)} / {_deg(s)}")
@@ -125,7 +136,7 @@ def table(results: list[dict], modes: list[str]) -> str:
         for mode in modes:
             row = r["slam"].get(mode)
             if row:
-                lines.append(f"| {r['preset']} seed {r['seed']} | {mode} | {row['tracked_fraction']:.0%} | {row['maps']} | "
+                lines.append(f"| {_label(r)} | {mode} | {row['tracked_fraction']:.0%} | {row['maps']} | "
                              f"{row['ms_per_frame']:.0f} | {row['seconds']:.0f} | {'yes' if row['error'] else 'no'} |")
     return "\n".join(lines)
 
@@ -141,6 +152,8 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--wind", type=float, default=None)
     ap.add_argument("--repeating-foliage", action="store_true")
+    ap.add_argument("--no-map-first", action="store_true", help="one ORB-SLAM3 pass instead of UMI's map, then localise")
+    ap.add_argument("--sessions", nargs="+", type=Path, default=None)
     a = ap.parse_args()
     sim_kwargs = {}
     if a.wind:
@@ -160,12 +173,13 @@ def main() -> None:
         train_session_vocabulary([voc_session], voc)
         print(f"vocabulary: {time.perf_counter() - t0:.1f} s (quick seed {a.vocabulary_seed})", flush=True)
         results = []
-        for preset in a.presets:
-            for seed in a.seeds:
-                r = one_session(root, preset, seed, a.modes, voc, a.pace, sim_kwargs)
-                results.append(r)
-                print(f"{preset} seed {seed}: done ({r['pipeline_s']:.0f} s pipeline, "
-                      + ", ".join(f"{m} {v['seconds']:.0f} s" for m, v in r["slam"].items()) + ")", flush=True)
+        runs = [(p, sd, None) for p in a.presets for sd in a.seeds] if not a.sessions else \
+            [(s.name, 0, s) for s in a.sessions]
+        for preset, seed, existing in runs:
+            r = one_session(root, preset, seed, a.modes, voc, a.pace, sim_kwargs, not a.no_map_first, existing)
+            results.append(r)
+            print(f"{preset} seed {seed}: done ({r['pipeline_s']:.0f} s pipeline, "
+                  + ", ".join(f"{m} {v['seconds']:.0f} s" for m, v in r["slam"].items()) + ")", flush=True)
         print()
         print(table(results, a.modes))
         if a.json:

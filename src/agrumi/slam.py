@@ -619,8 +619,16 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
             if inf.get("save_failed"):
                 result.warnings.append(f"{inf['save_failed']}: the {name} pass's poses are those of tracking time")
         final_name = "localize" if "localize" in passes else next(reversed(passes))
+        if final_name == "localize" and passes["localize"].error and passes["map"].error is None:
+            # the mapping pass is whole: it is ORB-SLAM3's trajectory in one pass, kept rather than lost
+            # (seen: with an IMU, ORB-SLAM3 dies on the first frame after loading an atlas of uninitialised maps)
+            result.warnings.append(f"{passes['localize'].error}; the trajectory is the mapping pass's")
+            final_name = "map"
         final = passes[final_name]
         logs = {name: (work / f"{name}.log").read_text(errors="replace") for name in passes if (work / f"{name}.log").is_file()}
+        for p in passes.values():
+            if p.error:
+                p.error = _rename_log(p.error, work, out)
         result.passes = {name: {**pass_summary(p), "imu_initialized": infos[name].get("imu_initialized"),
                                 "poses_from": "saved trajectory" if infos[name].get("saved_poses") else "tracking"}
                          for name, p in passes.items()}
@@ -633,7 +641,7 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
                 "video": str(video), "fps": fps, "frames": n, "passes": result.passes, "warnings": result.warnings,
                 "world_frame": "ORB-SLAM3's: the first keyframe of each map (gravity-aligned once the IMU is initialised); "
                                "align it to compare (agrumi evaluate does, per task)"}
-        crashed = [p for p in passes.values() if p.error]
+        crashed = [p for name, p in passes.items() if p.error and (name == final_name or name == "map")]
         with io.staged_outputs(session.output, output_folder(mode), owned=(output_folder(mode),)) as stage:
             d = stage / output_folder(mode)
             d.mkdir()
@@ -646,7 +654,7 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
         result.outputs = io.final_paths(stage, session.output, paths)
     if crashed:
         e = crashed[0]
-        raise SlamError(f"{_rename_log(e.error, work, out)}; the {final.done} frames it reported are in "
+        raise SlamError(f"{e.error}; the {final.done} frames it reported are in "
                         f"{out / 'camera_trajectory.csv'} ({final.tracked.sum()} tracked)")
     return result
 
