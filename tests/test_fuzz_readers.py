@@ -172,6 +172,15 @@ def _cases(root: Path) -> dict[str, Case]:
     io.write_csv(root / "signals.csv", ["frame", "t", "width_m"], np.column_stack([np.arange(5), np.arange(5) / 60, np.full(5, 0.05)]))
     cases["numeric_csv"] = Case(root / "signals.csv", [lambda p: io.read_csv(p, ["frame", "width_m"])], root / "signals.csv",
                                 finite=False)
+    io.write_slam_frames(root / "slam_frames.csv", np.arange(4) / 60, np.array([1, 2, 2, 3]), np.array([False, True, True, False]),
+                         np.zeros(4, int), np.array([0, 90, 85, 0]), np.array([20.0, 12.5, 11.0, -1.0]))
+    cases["slam_frames"] = Case(root / "slam_frames.csv", [io.read_slam_frames], root / "slam_frames.csv", finite=False)
+    from agrumi.vocabulary import train_vocabulary
+
+    rng = np.random.default_rng(0)
+    voc = train_vocabulary(rng.integers(0, 256, (300, 32), dtype=np.uint8), np.arange(300) // 30, k=3, levels=5)
+    io.write_dbow2_text(root / "voc.txt", voc)
+    cases["dbow2"] = Case(root / "voc.txt", [io.read_dbow2_text, io.read_dbow2_header], root / "voc.txt")
     for c in cases.values():  # every reader reads its valid file
         for read in c.readers:
             read(c.path.parent if c is cases["session"] else c.path)
@@ -184,7 +193,7 @@ def cases(tmp_path_factory) -> dict[str, Case]:
 
 
 READERS = ["session", "openicc", "pinhole", "imu_json", "imu_csv", "tum", "euroc", "motive", "umi_csv", "pose_csv",
-           "rig", "marker_poses", "tag_pkl", "segments", "numeric_csv"]
+           "rig", "marker_poses", "tag_pkl", "segments", "numeric_csv", "slam_frames", "dbow2"]
 TREES = ["session", "openicc", "pinhole", "imu_json", "rig", "segments"]
 
 
