@@ -760,8 +760,8 @@ def demo(
             _fail(InputError("--slam needs ORB-SLAM3's Python bindings (GPL-3.0): pip install 'agrumi[slam]'"))
     r = _run(quiet, run_demo, out_dir, preset=preset, seed=seed, slam=slam)
     for mode, sr in r.slam.items():
-        if isinstance(sr, str):
-            err.print(f"[yellow]warning: ORB-SLAM3 {mode}: {sr}[/]")
+        for w in [sr] if isinstance(sr, str) else sr.warnings:
+            err.print(f"[yellow]warning: ORB-SLAM3 {mode}: {w}[/]")
     if quiet:
         return
     s = r.simulation

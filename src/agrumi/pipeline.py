@@ -110,6 +110,7 @@ def run_demo(
                     result.slam[mode] = run_slam(out, mode=mode, vocabulary=voc, progress=progress)
                 except AgrumiError as e:  # a crash is a result of the comparison, not the end of the demo
                     result.slam[mode] = str(e)
+            stages.append(f"slam {mode}")
         if "evaluate" in results:
             with timed("evaluate with ORB-SLAM3", timings):
                 results["evaluate"], _, _ = run_if_needed("evaluate", out, force=True, progress=progress)
