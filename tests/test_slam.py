@@ -189,7 +189,7 @@ def test_monocular_orbslam3_tracks_most_of_the_quick_session(slam_session, vocab
     from agrumi.slam import run_slam
 
     r = run_slam(slam_session, mode="mono", vocabulary=vocabulary_file, map_first=False)
-    # measured 60-94 % on this session over six runs with different masks; the
+    # measured on this session: 60 % with this mask, 80-94 % with earlier ones; the
     # margin is for a loaded machine (ORB-SLAM3's mapping runs in threads beside it)
     assert r.tracked_fraction >= 0.4, r.passes
     assert r.passes["track"]["poses_from"] == "saved trajectory"
