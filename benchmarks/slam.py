@@ -14,7 +14,7 @@ runs ``agrumi slam`` in each mode and ``agrumi evaluate``, and prints per task:
   per session the median time per frame and the map resets.
 
     python benchmarks/slam.py [--presets quick paper] [--seeds 0] [--modes mono mono-inertial]
-                              [--vocabulary-seed 99] [--pace 1] [--keep DIR] [--json out.json]
+                              [--vocabulary-seed 99] [--pace F] [--keep DIR] [--json out.json]
                               [--wind M_S] [--repeating-foliage] [--no-map-first]
                               [--sessions SESSION ...]
 
@@ -86,7 +86,8 @@ def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary
     for mode in modes:
         t0 = time.perf_counter()
         try:
-            r = run_slam(path, mode=mode, vocabulary=vocabulary, pace=pace, map_first=map_first)
+            r = run_slam(path, mode=mode, vocabulary=vocabulary, map_first=map_first,
+                         **({} if pace is None else {"pace": pace}))
             err = None
         except Exception as e:  # a crash is a result here: it is what ORB-SLAM3 did
             r, err = None, str(e)
@@ -147,7 +148,7 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--modes", nargs="+", default=["mono", "mono-inertial"])
     ap.add_argument("--vocabulary-seed", type=int, default=99)
-    ap.add_argument("--pace", type=float, default=1.0)
+    ap.add_argument("--pace", type=float, default=None, help="agrumi slam's default (slam.DEFAULT_PACE) unless given")
     ap.add_argument("--keep", type=Path, default=None, help="keep the sessions in this folder")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--wind", type=float, default=None)

@@ -39,6 +39,11 @@ from .errors import AgrumiError, InputError
 from .progress import ProgressFn, no_progress
 
 MODES = ("mono-inertial", "mono")
+#: frames are fed no faster than this many frame periods apart. ORB-SLAM3 maps
+#: in threads beside its tracking; on 2 cores at the video's own rate (1) its
+#: mapping fell behind: a quick session's tasks came out 59 and 4 mm (Sim(3))
+#: at 3 against 221 and 12 mm at 1, the machine loaded alike
+DEFAULT_PACE = 3.0
 DEFAULT_FEATURES = 1250
 #: ORB-SLAM3's Tracking::eTrackingState values
 STATE_NOT_INITIALIZED, STATE_OK, STATE_RECENTLY_LOST, STATE_LOST, STATE_OK_KLT = 1, 2, 3, 4, 5
@@ -532,7 +537,7 @@ def _imu_rows(session: Session, offset: float) -> np.ndarray:
 
 
 def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: str | Path | None = None,
-             features: int = DEFAULT_FEATURES, map_first: bool = True, pace: float = 1.0,
+             features: int = DEFAULT_FEATURES, map_first: bool = True, pace: float = DEFAULT_PACE,
              progress: ProgressFn = no_progress) -> SlamResult:
     """ORB-SLAM3 over the session's on-board video, into ``output/slam-MODE/``:
     UMI's ``camera_trajectory.csv`` (from the localisation pass, or the only
@@ -540,7 +545,8 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
     map, points, time) and ``slam.json`` (the settings used, per pass the
     tracked fraction, the map resets, the time per frame, and any crash).
     ``pace``: frames are fed no faster than ``pace`` x the video's frame
-    period (1: real time, as ORB-SLAM3 is built for; 0: as fast as it goes)."""
+    period (1: real time, what ORB-SLAM3 is built for on a machine with cores
+    to spare; 0: as fast as it goes; ``DEFAULT_PACE`` says why 3)."""
     from .video import VideoReader
 
     if mode not in MODES:
