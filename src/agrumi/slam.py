@@ -41,8 +41,9 @@ from .progress import ProgressFn, no_progress
 MODES = ("mono-inertial", "mono")
 #: frames are fed no faster than this many frame periods apart. ORB-SLAM3 maps
 #: in threads beside its tracking; on 2 cores at the video's own rate (1) its
-#: mapping fell behind: a quick session's tasks came out 59 and 4 mm (Sim(3))
-#: at 3 against 221 and 12 mm at 1, the machine loaded alike
+#: mapping fell behind. A quick session's two tasks (Sim(3), one pass, the
+#: machine loaded alike): 206 and 123 mm at 1, 221 and 12 mm at 3; mapped
+#: first at 3, 59 and 4 mm
 DEFAULT_PACE = 3.0
 DEFAULT_FEATURES = 1250
 #: ORB-SLAM3's Tracking::eTrackingState values
