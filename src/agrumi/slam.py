@@ -7,10 +7,11 @@ the atlas saved), then localises each demonstration against it
 session itself: a first pass over the on-board video builds the map and saves
 ORB-SLAM3's atlas (settings key ``System.SaveAtlasToFile``, written at
 shutdown); a second pass loads it (``System.LoadAtlasFromFile``) and tracks
-every frame again in localisation mode (``activate_localization_mode``: no new
-keyframes, a lost frame relocalises against the map). UMI's fork has its own
+every frame again, ORB-SLAM3 merging the new map it starts into the loaded
+one when it recognises the place. UMI's fork has its own
 ``LocalizeMonocular`` call for this; pyorbslam3 has the stock ORB-SLAM3 API,
-and these two are its way to the same effect.
+whose localisation mode never relocalised into a loaded map (it relocalises
+in the active map, a new empty one after a load), and has none with an IMU.
 
 Each pass runs in a spawned child process: ORB-SLAM3 is C++ and can die
 (a segfault, an ``exit()`` on a bad vocabulary). The child streams every
@@ -41,8 +42,8 @@ from .progress import ProgressFn, no_progress
 MODES = ("mono-inertial", "mono")
 #: frames are fed no faster than this many frame periods apart. ORB-SLAM3 maps
 #: in threads beside its tracking; on 2 cores at the video's own rate (1) its
-#: mapping fell behind. A quick session's two tasks (Sim(3), one pass, the
-#: machine loaded alike): 206 and 123 mm at 1, 221 and 12 mm at 3; mapped
+#: mapping fell behind. A quick session's two tasks in hand runs (Sim(3), one
+#: pass, the machine loaded alike): 206 and 123 mm at 1, 221 and 12 mm at 3; mapped
 #: first at 3, 59 and 4 mm
 DEFAULT_PACE = 3.0
 DEFAULT_FEATURES = 1250
@@ -167,7 +168,6 @@ def _child(job: SlamJob, conn) -> None:
     batch: list = []
     n = len(job.t_frames)
     t_last = time.perf_counter()
-    n_masked = 0 if job.mask is None else int(job.mask.sum())
     with VideoReader(job.video) as r:
         for i, img in enumerate(r.frames(gray=True, threads=1)):
             if i >= n:
@@ -466,8 +466,8 @@ def static_features(frames: list[np.ndarray], mask: np.ndarray | None, cell: int
     over the video, that is on something that moves with the camera: the
     finger tips, the housing's edges, the lens' rim, corners of the mask
     itself. ORB-SLAM3 tracks such features as if they were scene points and
-    turns the camera too little (on a quick session it turned 42 % of the true
-    angle with the fingers masked alone)."""
+    turns the camera too little (in a hand run on a quick session it turned 42 %
+    of the true angle with the fingers masked alone)."""
     import cv2
 
     h, w = frames[0].shape
@@ -493,30 +493,29 @@ def _spread_frames(video: Path, n: int = STATIC_FRAMES) -> list[np.ndarray]:
         return [np.array(img) for i, img in enumerate(r.frames(gray=True)) if i in keep]
 
 
-def slam_mask(session: Session, width: int, height: int) -> tuple[np.ndarray | None, str]:
-    """(H, W) bool, the pixels blanked before ORB-SLAM3 sees them (pyorbslam3
-    takes no mask), and what they are: the session's mask polygons (the
-    housing) and everywhere the fingers went. Features on the fingers, their
-    ArUco markers above all, move with the camera and hold ORB-SLAM3's camera
-    still: unmasked, a quick session's tasks came out 250-460 mm and 160-170
-    deg off after a Sim(3) alignment. (The fingers' whole 3D box, which
-    agrumi's optical flow leaves out, blanked too much: 26 % of the paper
-    session tracked, against 97 %.)"""
+def slam_mask(session: Session, width: int, height: int) -> tuple[np.ndarray, str]:
+    """(H, W) bool, the pixels hidden from ORB-SLAM3 (pyorbslam3 takes no mask;
+    ``fill_masked`` covers them), and what they are: the session's mask
+    polygons (the housing), everywhere ``segment`` saw the finger markers, and
+    features fixed in the image. Features on what moves with the camera, the
+    fingers' ArUco markers above all, hold ORB-SLAM3's camera still. (The
+    fingers' whole 3D box, which agrumi's optical flow leaves out, hid too
+    much: in a hand run 26 % of the paper session tracked, against 97 %.)"""
     from .segment import mask_image
 
     cfg = session.config
     m = mask_image(width, height, cfg.onboard.mask_polygons)
     m = np.zeros((height, width), bool) if m is None else m > 0
     pkl = session.output / "tag_detection.pkl"
-    if not pkl.is_file():
-        m |= static_features(_spread_frames(session.path(cfg.onboard.video)), m)
-        return m, ("the mask polygons and the features fixed to the camera; the fingers are not masked where they "
-                   "move (run 'agrumi segment' first)")
-    dets = io.read_tag_detection_pkl(pkl)
-    ids = (cfg.gripper.left_finger.id, cfg.gripper.right_finger.id)
-    m |= finger_mask(dets, ids, width, height)
+    if pkl.is_file():
+        ids = (cfg.gripper.left_finger.id, cfg.gripper.right_finger.id)
+        m |= finger_mask(io.read_tag_detection_pkl(pkl), ids, width, height)
+        what = "the mask polygons, the fingers (output/tag_detection.pkl) and the features fixed to the camera"
+    else:
+        what = ("the mask polygons and the features fixed to the camera; the fingers are not masked where they "
+                "move (run 'agrumi segment' first)")
     m |= static_features(_spread_frames(session.path(cfg.onboard.video)), m)
-    return m, "the mask polygons, the fingers (output/tag_detection.pkl) and the features fixed to the camera"
+    return m, what
 
 
 def imu_offset(session: Session) -> tuple[float, str]:
@@ -644,7 +643,7 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
         result.ms_per_frame = result.passes[final_name]["ms_per_frame_median"]
         meta = {"mode": mode, "map_first": map_first, "pace": pace, "trajectory_from": final_name, "features": features,
                 "vocabulary": voc_info, "imu_time_offset_s": offset if inertial else None,
-                "imu_time_offset_source": offset_source if inertial else None, "mask_polygons": len(cfg.mask_polygons), "mask": mask_source, "masked_fraction": 0.0 if mask is None else float(mask.mean()),
+                "imu_time_offset_source": offset_source if inertial else None, "mask_polygons": len(cfg.mask_polygons), "mask": mask_source, "masked_fraction": float(mask.mean()),
                 "video": str(video), "fps": fps, "frames": n, "passes": result.passes, "warnings": result.warnings,
                 "world_frame": "ORB-SLAM3's: the first keyframe of each map (gravity-aligned once the IMU is initialised); "
                                "align it to compare (agrumi evaluate does, per task)"}
@@ -652,7 +651,7 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
         with io.staged_outputs(session.output, output_folder(mode), owned=(output_folder(mode),)) as stage:
             d = stage / output_folder(mode)
             d.mkdir()
-            paths = [d / "camera_trajectory.csv", d / "slam_frames.csv", d / "slam.json"]
+            paths = [d / name for name in OUTPUTS]
             write_pass(paths[0], paths[1], t_frames, final)
             io.write_json(paths[2], meta)
             for name, text in logs.items():
