@@ -65,17 +65,8 @@ def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary
     t0 = time.perf_counter()
     if existing is not None:
         run_evaluate(path)  # agrumi's methods, on the session as it is
-    elif sim_kwargs:
-        # the options reach simulate(); the demo then runs on that session
-        simulate(path, preset, seed=seed, overwrite=True, **sim_kwargs)
-        from agrumi.stages import ORDER, handed_over, run_if_needed
-
-        results = {}
-        for name in ORDER:
-            r, _, _ = run_if_needed(name, path, force=True, handover=handed_over(name, results))
-            results[name] = r
     else:
-        run_demo(path, preset=preset, seed=seed)
+        run_demo(path, preset=preset, seed=seed, scene=sim_kwargs)
     pipeline_s = time.perf_counter() - t0
     out = {"preset": preset, "seed": seed, "pipeline_s": pipeline_s, "methods": {}, "slam": {}, "existing": existing is not None}
     ev = json.loads((path / "output" / "evaluation.json").read_text())

@@ -65,10 +65,12 @@ def run_demo(
     seed: int = 0,
     slam: bool = False,
     progress: ProgressFn = no_progress,
+    scene: dict | None = None,
 ) -> DemoResult:
     """Simulate a ``preset`` session into ``out_dir`` and run the pipeline on it.
     With ``slam``, ORB-SLAM3 in both modes too (``agrumi slam``, the optional
-    extra), then ``evaluate`` again to compare it per task.
+    extra), then ``evaluate`` again to compare it per task. ``scene``: the
+    simulator's scene options (``wind``, ``repeating_foliage``).
 
     A folder that already holds a simulated session is replaced; any other
     non-empty folder is left alone and reported."""
@@ -80,7 +82,7 @@ def run_demo(
     start_background_warm_up()  # numba's first compile, on whatever core the stages leave idle
     timings: list[tuple[str, float, float]] = []
     with timed("simulate", timings):
-        sim = simulate(out, preset, seed=seed, overwrite=True, progress=progress)
+        sim = simulate(out, preset, seed=seed, overwrite=True, progress=progress, **(scene or {}))
     session = load_session(out)
     stages = ["simulate", "load session"]
     gt = session.config.groundtruth
