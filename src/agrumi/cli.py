@@ -687,6 +687,26 @@ def export(
 
 
 @app.command()
+def view(
+    session: Path = typer.Argument(..., help="Session folder (or its session.yaml), at any stage."),
+    save: Optional[Path] = typer.Option(None, "--save", help="The .rrd to write (default: output/session.rrd)."),
+    spawn: bool = typer.Option(False, "--spawn", help="Then open it in the Rerun viewer (where a display is)."),
+    every: int = typer.Option(2, min=1, help="Log every Nth frame of each video (1: full rate)."),
+    max_res: int = typer.Option(640, min=0, help="Longest image side in pixels (0: full size)."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """A Rerun recording of the session: videos with detections, signals, task spans, rig, trajectories (optional extra agrumi[view])."""
+    from .view import write_recording
+
+    r = _run(quiet, write_recording, session, save, every=every, max_res=max_res or None, spawn=spawn)
+    if quiet:
+        return
+    for note in r.notes:
+        out.print(f"  {note}", markup=False, highlight=False, soft_wrap=True)
+    out.print(f"Wrote {r.path} ({r.path.stat().st_size / 1e6:.1f} MB, {r.seconds:.1f} s)")
+
+
+@app.command()
 def run(
     paths: list[Path] = typer.Argument(..., help="Sessions, or folders searched for session.yaml (a field day)."),
     until: Optional[str] = typer.Option(None, help="Stop after this stage: segment, calibrate-rig, localize, track or evaluate."),
