@@ -174,6 +174,14 @@ def main() -> None:
                   + ", ".join(f"{m} {v['seconds']:.0f} s" for m, v in r["slam"].items()) + ")", flush=True)
         print()
         print(table(results, a.modes))
+        # a "-" in the table is explained here, never left silent
+        for r in results:
+            for mode, v in r["slam"].items():
+                for what in ("error", "evaluate_error"):
+                    if v.get(what):
+                        print(f"{_label(r)} {mode}: {what.replace('_', ' ')}: {v[what]}")
+                for w in v.get("warnings") or []:
+                    print(f"{_label(r)} {mode}: warning: {w}")
         if a.json:
             a.json.write_text(json.dumps(results, indent=1, default=float))
 

@@ -38,6 +38,16 @@ def test_imu_chunks_give_each_frame_the_samples_since_the_previous_one():
     assert np.all(np.diff(b2) >= 0)
 
 
+def test_each_lap_is_on_a_later_clock_than_the_one_before():
+    from agrumi.slam import LAP_GAP_S, lap_offset
+
+    t = np.arange(600) / 60
+    assert lap_offset(0, t) == 0
+    # the second lap's first frame comes LAP_GAP_S after the first lap's last
+    assert t[0] + lap_offset(1, t) - t[-1] == pytest.approx(LAP_GAP_S)
+    assert lap_offset(2, t) == pytest.approx(2 * lap_offset(1, t))
+
+
 def test_map_indices_count_a_new_map_at_each_reinitialisation():
     s = np.array([STATE_NOT_INITIALIZED] * 3 + [STATE_OK] * 4 + [STATE_RECENTLY_LOST] * 2 + [STATE_OK] * 2
                  + [STATE_LOST, STATE_NOT_INITIALIZED, STATE_NOT_INITIALIZED, STATE_OK, STATE_NOT_INITIALIZED, STATE_OK])
@@ -179,20 +189,45 @@ def test_a_crash_in_orbslam3_is_one_line_and_keeps_the_frames(slam_session, voca
 
 
 @needs_orbslam3
+def test_a_crash_in_the_second_lap_keeps_the_first(slam_session, vocabulary_file, monkeypatch):
+    """Mapped first, ORB-SLAM3 dying in the second lap: the first lap is a whole
+    trajectory of the session, kept, and the warning says why."""
+    from agrumi.slam import CRASH_ENV
+
+    monkeypatch.setenv(CRASH_ENV, "40")
+    p = subprocess.run([sys.executable, "-m", "agrumi", "slam", str(slam_session), "--mode", "mono", "--pace", "1",
+                        "--vocabulary", str(vocabulary_file), "-q"], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "died in the localize pass at frame 40 of" in p.stderr and "the trajectory is the mapping lap's" in p.stderr
+    meta = json.loads((slam_session / "output" / "slam-mono" / "slam.json").read_text())
+    assert meta["trajectory_from"] == "map"
+    assert meta["passes"]["map"]["frames_reported"] == meta["frames"] and meta["passes"]["localize"]["frames_reported"] == 40
+    frames = io.read_slam_frames(slam_session / "output" / "slam-mono" / "slam_frames.csv")
+    assert len(frames["frame"]) == meta["frames"] and np.all(frames["ms"] > 0)  # every frame of the first lap
+    assert frames["tracked"].mean() == pytest.approx(meta["passes"]["map"]["tracked_fraction"])
+
+
+@needs_orbslam3
 def test_monocular_orbslam3_tracks_most_of_the_quick_session(slam_session, vocabulary_file):
-    """ORB-SLAM3 is multi-threaded and not deterministic: margins. Most frames
-    tracked, one row per frame on the session clock, and evaluate's per-task
-    figures from those rows. Its accuracy is NOT asserted here: on the quick
-    sessions ORB-SLAM3's monocular translation fails (docs/benchmarks.md,
-    "ORB-SLAM3 in the loop"); on the paper preset it is within centimetres."""
+    """The default, a map first (two laps over the video in one ORB-SLAM3).
+    ORB-SLAM3 is multi-threaded and not deterministic: margins. Most frames of
+    the kept lap tracked, one row per frame on the session clock, and
+    evaluate's per-task figures from those rows. Its accuracy is NOT asserted
+    here: on the quick sessions ORB-SLAM3's monocular translation fails in
+    some runs (docs/benchmarks.md, "ORB-SLAM3 in the loop"). Fed at the
+    video's rate (pace 1) to keep the suite short."""
     from agrumi.evaluate import run_evaluate
     from agrumi.slam import run_slam
 
-    r = run_slam(slam_session, mode="mono", vocabulary=vocabulary_file, map_first=False)
-    # measured on this session: 60 % with this mask, 80-94 % with earlier ones; the
+    r = run_slam(slam_session, mode="mono", vocabulary=vocabulary_file, pace=1.0)
+    assert list(r.passes) == ["map", "localize"]
+    assert all(p["frames_reported"] == p["frames"] and p["error"] is None for p in r.passes.values())
+    # measured on this session: the second lap 99.7 % (the first 95 %); the
     # margin is for a loaded machine (ORB-SLAM3's mapping runs in threads beside it)
     assert r.tracked_fraction >= 0.4, r.passes
-    assert r.passes["track"]["poses_from"] == "saved trajectory"
+    assert r.passes["localize"]["poses_from"] == "saved trajectory"
+    meta = json.loads((slam_session / "output" / "slam-mono" / "slam.json").read_text())
+    assert meta["trajectory_from"] == "localize" and meta["map_first"] is True
     t, xyz, q = io.read_tum(slam_session / "groundtruth" / "trajectory.tum")
     d = io.read_umi_camera_trajectory(slam_session / "output" / "slam-mono" / "camera_trajectory.csv")
     assert np.allclose(d["timestamp"], t, atol=1e-6)  # one row per frame, on the session clock

@@ -3,15 +3,16 @@ by agrumi itself, as UMI runs it.
 
 UMI builds a map first (``02_create_map.py``: ORB-SLAM3 over a mapping video,
 the atlas saved), then localises each demonstration against it
-(``03_batch_slam.py``). With one continuous session the mapping video is the
-session itself: a first pass over the on-board video builds the map and saves
-ORB-SLAM3's atlas (settings key ``System.SaveAtlasToFile``, written at
-shutdown); a second pass loads it (``System.LoadAtlasFromFile``) and tracks
-every frame again, ORB-SLAM3 merging the new map it starts into the loaded
-one when it recognises the place. UMI's fork has its own
-``LocalizeMonocular`` call for this; pyorbslam3 has the stock ORB-SLAM3 API,
-whose localisation mode never relocalised into a loaded map (it relocalises
-in the active map, a new empty one after a load), and has none with an IMU.
+(``03_batch_slam.py``, with its fork's ``LocalizeMonocular``). With one
+continuous session the mapping video is the session itself, and the same
+effect comes from one ORB-SLAM3 fed the video twice: the first lap builds
+the map; at the second lap's first frame the camera jumps back to the
+session's start, ORB-SLAM3 loses the track and relocalises in the map it
+built, then tracks every frame again against it, with the keyframes of the
+whole session behind it. (Saving the atlas and loading it in a second
+process, as UMI does, worked but did not serve: stock ORB-SLAM3 starts a new,
+empty map after a load and relocalises only in that one, so the second pass
+began from scratch again; with an IMU it died on its first frame.)
 
 Each pass runs in a spawned child process: ORB-SLAM3 is C++ and can die
 (a segfault, an ``exit()`` on a bad vocabulary). The child streams every
@@ -47,6 +48,9 @@ MODES = ("mono-inertial", "mono")
 #: first at 3, 59 and 4 mm
 DEFAULT_PACE = 3.0
 DEFAULT_FEATURES = 1250
+#: seconds of session clock between the mapping lap's last frame and the second
+#: lap's first (ORB-SLAM3 needs increasing timestamps; under its 3 s relocalisation window)
+LAP_GAP_S = 1.0
 #: ORB-SLAM3's Tracking::eTrackingState values
 STATE_NOT_INITIALIZED, STATE_OK, STATE_RECENTLY_LOST, STATE_LOST, STATE_OK_KLT = 1, 2, 3, 4, 5
 TRACKED_STATES = (STATE_OK, STATE_OK_KLT)
@@ -59,9 +63,6 @@ def output_folder(mode: str) -> str:
 #: a test hook: the child kills itself with SIGSEGV after this many frames,
 #: as ORB-SLAM3 does when it crashes (tests/test_slam.py)
 CRASH_ENV = "AGRUMI_SLAM_TEST_CRASH_AFTER"
-ATLAS_NAME = "agrumi_atlas"
-#: mapping passes tried when ORB-SLAM3 dies saving the atlas
-MAP_ATTEMPTS = 2
 
 
 class SlamError(AgrumiError):
@@ -129,7 +130,8 @@ class PassResult:
 
     @property
     def tracked(self) -> np.ndarray:
-        return np.isin(self.state, TRACKED_STATES) & np.isfinite(self.T_wc[:, 0, 0])
+        # every element: with an IMU ORB-SLAM3 has returned a pose with a NaN translation
+        return np.isin(self.state, TRACKED_STATES) & np.isfinite(self.T_wc).all(axis=(1, 2))
 
 
 @dataclass(frozen=True)
@@ -142,6 +144,7 @@ class SlamJob:
     trajectory: str  # where the child saves ORB-SLAM3's own trajectory (EuRoC), in workdir
     inertial: bool
     t_frames: np.ndarray
+    laps: int  # 2: a mapping lap, then the lap whose poses are kept; 1: one lap
     imu: np.ndarray | None  # (M, 7) rows [t, gx, gy, gz, ax, ay, az], session clock
     T_imu_cam: np.ndarray
     mask: np.ndarray | None  # (H, W) bool: pixels blanked (the gripper)
@@ -150,56 +153,73 @@ class SlamJob:
 
 
 # -- the child --------------------------------------------------------------------------------
+def lap_offset(lap: int, t_frames: np.ndarray) -> float:
+    """Session time added to lap ``lap``'s frame (and IMU) times: ORB-SLAM3 needs them increasing."""
+    span = float(t_frames[-1] - t_frames[0]) if len(t_frames) else 0.0
+    return lap * (span + LAP_GAP_S)
+
+
 def _child(job: SlamJob, conn) -> None:
-    """Run ORB-SLAM3 over the video, sending [(frame, state, T_wc or None,
-    points, ms), ...] batches, then ("done", info)."""
+    """Run ORB-SLAM3 over the video ``job.laps`` times, sending [(lap, frame,
+    state, T_wc or None, points, ms), ...] batches, then ("done", info)."""
     # ORB-SLAM3 prints a great deal to stdout: into the log, away from the user's terminal
     fd = os.open(job.log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     os.dup2(fd, 1)
     os.dup2(fd, 2)
-    os.chdir(job.workdir)  # the atlas is saved to and loaded from ./<name>.osa
+    os.chdir(job.workdir)  # whatever ORB-SLAM3 writes by itself lands in the scratch folder
     import pyorbslam3 as pos
 
     from .video import VideoReader
 
     sensor = pos.Sensor.IMU_MONOCULAR if job.inertial else pos.Sensor.MONOCULAR
     slam = pos.Slam(job.vocabulary, job.settings, sensor)
+    # each lap's IMU and frame times move by the same offset: the same chunks
     bounds = imu_chunks(job.imu[:, 0], job.t_frames) if job.inertial else None
     batch: list = []
     n = len(job.t_frames)
     t_last = time.perf_counter()
-    with VideoReader(job.video) as r:
-        for i, img in enumerate(r.frames(gray=True, threads=1)):
-            if i >= n:
-                break
-            if job.crash_after is not None and i >= job.crash_after:
-                conn.send(batch)
-                os.kill(os.getpid(), signal.SIGSEGV)
-            img = np.array(img)  # the decoder's buffer is read-only
-            if job.mask is not None:
-                img = fill_masked(img, job.mask)
-            chunk = job.imu[bounds[i]:bounds[i + 1]] if job.inertial else None
-            t0 = time.perf_counter()
-            res = slam.track_monocular(img, float(job.t_frames[i]), imu=chunk)
-            ms = (time.perf_counter() - t0) * 1e3
-            if job.frame_period_s > 0:
-                # ORB-SLAM3 maps in threads beside tracking and expects frames
-                # no faster than a camera gives them (its examples sleep so):
-                # frames fed faster outrun the mapping and lose the track
-                rest = job.frame_period_s - (time.perf_counter() - t_last)
-                if rest > 0:
-                    time.sleep(rest)
-            t_last = time.perf_counter()
-            T = np.asarray(res.pose_wc, float) if res.pose_valid else None
-            batch.append((i, int(res.state), T, int(res.num_tracked_points), ms))
-            if len(batch) >= 30:
-                conn.send(batch)
-                batch = []
+    for lap in range(job.laps):
+        off = lap_offset(lap, job.t_frames)
+        if lap:
+            conn.send(batch)
+            batch = []
+            conn.send(("lap", lap))
+            time.sleep(1.0)  # let local mapping finish the first lap's last keyframes
+        with VideoReader(job.video) as r:
+            for i, img in enumerate(r.frames(gray=True, threads=1)):
+                if i >= n:
+                    break
+                if job.crash_after is not None and lap == job.laps - 1 and i >= job.crash_after:
+                    conn.send(batch)
+                    os.kill(os.getpid(), signal.SIGSEGV)
+                img = np.array(img)  # the decoder's buffer is read-only
+                if job.mask is not None:
+                    img = fill_masked(img, job.mask)
+                chunk = None
+                if job.inertial:
+                    chunk = job.imu[bounds[i]:bounds[i + 1]].copy()
+                    chunk[:, 0] += off
+                t0 = time.perf_counter()
+                res = slam.track_monocular(img, float(job.t_frames[i] + off), imu=chunk)
+                ms = (time.perf_counter() - t0) * 1e3
+                if job.frame_period_s > 0:
+                    # ORB-SLAM3 maps in threads beside tracking and expects frames
+                    # no faster than a camera gives them (its examples sleep so):
+                    # frames fed faster outrun the mapping and lose the track
+                    rest = job.frame_period_s - (time.perf_counter() - t_last)
+                    if rest > 0:
+                        time.sleep(rest)
+                t_last = time.perf_counter()
+                T = np.asarray(res.pose_wc, float) if res.pose_valid else None
+                batch.append((lap, i, int(res.state), T, int(res.num_tracked_points), ms))
+                if len(batch) >= 30:
+                    conn.send(batch)
+                    batch = []
     conn.send(batch)
     imu_init = bool(job.inertial and slam.time_from_imu_init() > 0)
     conn.send(("shutdown", None))
-    time.sleep(1.0)  # let local mapping and loop closing finish the last keyframes before the atlas is saved
-    slam.shutdown()  # saves the atlas when the settings name one
+    time.sleep(1.0)  # let local mapping and loop closing finish the last keyframes
+    slam.shutdown()
     # every frame again, relative to its keyframe after the last optimisations
     # and merges, in the frame of the largest map (ORB-SLAM3 may die here when
     # that map has no keyframes: the per-frame results are already sent)
@@ -213,37 +233,48 @@ def _child(job: SlamJob, conn) -> None:
     conn.close()
 
 
-def run_pass(job: SlamJob, label: str, progress: ProgressFn = no_progress) -> tuple[PassResult, dict]:
-    """One pass in a spawned child. A child that dies is a PassResult with
+def run_laps(job: SlamJob, labels: tuple[str, ...], progress: ProgressFn = no_progress) -> tuple[list[PassResult], dict]:
+    """Every lap of ``job`` in one spawned child, one PassResult per lap begun
+    (named ``labels``). A child that dies leaves the lap it was in with
     ``error`` set and the frames it sent; never an exception here."""
     n = len(job.t_frames)
-    res = PassResult(np.zeros(n, np.int64), np.full((n, 4, 4), np.nan), np.zeros(n, np.int64), np.full(n, np.nan))
+
+    def blank() -> PassResult:
+        return PassResult(np.zeros(n, np.int64), np.full((n, 4, 4), np.nan), np.zeros(n, np.int64), np.full(n, np.nan))
+
+    laps: list[PassResult] = [blank()]
     info: dict = {}
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(job, child), daemon=True, name=f"agrumi-orbslam3-{label}")
+    proc = ctx.Process(target=_child, args=(job, child), daemon=True, name="agrumi-orbslam3")
     proc.start()
     child.close()
     stage = "tracking"
-    progress(label, 0, n)
+    progress(f"slam: {labels[0]}", 0, n)
     try:
         while True:
             try:
                 msg = parent.recv()
             except EOFError:
                 break
+            if isinstance(msg, tuple) and msg[0] == "lap":
+                laps.append(blank())
+                progress(f"slam: {labels[msg[1]]}", 0, n)
+                continue
             if isinstance(msg, tuple) and msg[0] in ("shutdown", "saving"):
                 stage = msg[0]
                 continue
             if isinstance(msg, tuple) and msg[0] == "done":
                 info = msg[1]
                 break
-            for i, s, T, pts, ms in msg:
+            for lap, i, s, T, pts, ms in msg:
+                res = laps[lap]
                 res.state[i], res.n_points[i], res.ms[i] = s, pts, ms
                 if T is not None:
                     res.T_wc[i] = T
                 res.done = i + 1
-            progress(label, res.done, n)
+            if msg:
+                progress(f"slam: {labels[len(laps) - 1]}", laps[-1].done, n)
     finally:
         proc.join(timeout=60)
         if proc.is_alive():
@@ -253,20 +284,21 @@ def run_pass(job: SlamJob, label: str, progress: ProgressFn = no_progress) -> tu
     if not info:
         code = proc.exitcode
         how = f"signal {-code} ({signal.Signals(-code).name})" if code is not None and code < 0 else f"exit code {code}"
-        where = {"shutdown": "while shutting down (saving the atlas)", "saving": "while saving its trajectory",
-                 "tracking": f"at frame {res.done} of {n}"}[stage]
-        msg = f"ORB-SLAM3 died in the {label} pass {where}, {how}"
+        where = {"shutdown": "while shutting down", "saving": "while saving its trajectory",
+                 "tracking": f"at frame {laps[-1].done} of {n}"}[stage]
+        msg = f"ORB-SLAM3 died in the {labels[len(laps) - 1]} pass {where}, {how}"
         last = _last_line(Path(job.log))
         if last:
             msg += f" (its last words: '{last}')"
         if stage == "saving":
             info = {"save_failed": msg}  # every frame was reported: the tracking poses stand
         else:
-            res.error = f"{msg}; its log: {job.log}"
+            laps[-1].error = f"{msg}; its log: {job.log}"
     saved = Path(job.workdir) / job.trajectory
     if saved.is_file():
-        info["saved_poses"] = use_saved_trajectory(res, saved, job.t_frames, job.T_imu_cam if job.inertial else None)
-    return res, info
+        info["saved_poses"] = [use_saved_trajectory(res, saved, job.t_frames + lap_offset(k, job.t_frames),
+                                                    job.T_imu_cam if job.inertial else None) for k, res in enumerate(laps)]
+    return laps, info
 
 
 def _last_line(log: Path) -> str:
@@ -407,7 +439,8 @@ def resolve_vocabulary(session: Session, vocabulary: str | Path | None, progress
     ORBvoc.txt if pyorbslam3 has it, else one trained on this session's frames
     (cached; optimistic, and said so)."""
     if vocabulary is not None:
-        p = Path(vocabulary)
+        # absolute: the child runs in its own scratch folder
+        p = Path(vocabulary).resolve()
         io.read_dbow2_header(p)  # a wrong file is one line here, not an exit() inside ORB-SLAM3
         return p, {"source": "given", "path": str(p)}
     off = official_vocabulary()
@@ -540,8 +573,8 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
              features: int = DEFAULT_FEATURES, map_first: bool = True, pace: float = DEFAULT_PACE,
              progress: ProgressFn = no_progress) -> SlamResult:
     """ORB-SLAM3 over the session's on-board video, into ``output/slam-MODE/``:
-    UMI's ``camera_trajectory.csv`` (from the localisation pass, or the only
-    pass with ``map_first`` False), ``slam_frames.csv`` (per frame: state,
+    UMI's ``camera_trajectory.csv`` (from the second lap over the video, or
+    the only one with ``map_first`` False), ``slam_frames.csv`` (per frame: state,
     map, points, time) and ``slam.json`` (the settings used, per pass the
     tracked fraction, the map resets, the time per frame, and any crash).
     ``pace``: frames are fed no faster than ``pace`` x the video's frame
@@ -587,57 +620,34 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
     with tempfile.TemporaryDirectory(prefix="agrumi-slam-") as work:
         work = Path(work)
 
-        def settings(name: str, save: str | None, load: str | None) -> str:
-            p = work / f"{name}.yaml"
-            io.write_orbslam_settings(p, width=width, height=height, fps=fps, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
-                                      k=tuple(cam.k), T_imu_cam=T_imu_cam, gyro_noise=noise.gyro_noise_density,
-                                      accel_noise=noise.accel_noise_density, gyro_walk=noise.gyro_random_walk,
-                                      accel_walk=noise.accel_random_walk, imu_rate_hz=cfg.imu.rate_hz, n_features=features,
-                                      save_atlas=save, load_atlas=load)
-            return str(p)
-
-        def job(name: str, save: str | None, load: str | None) -> SlamJob:
-            crash = os.environ.get(CRASH_ENV)
-            return SlamJob(str(video), settings(name, save, load), str(voc), str(work), str(work / f"{name}.log"),
-                           f"{name}_trajectory.txt", inertial, t_frames, imu, T_imu_cam, mask, int(crash) if crash else None,
-                           pace / fps if pace > 0 else 0.0)
-
-        passes: dict[str, PassResult] = {}
-        infos: dict[str, dict] = {}
-        if map_first:
-            atlas = work / f"{ATLAS_NAME}.osa"
-            for attempt in range(MAP_ATTEMPTS):
-                passes["map"], infos["map"] = run_pass(job("map", ATLAS_NAME, None), "slam: map", progress)
-                if passes["map"].error is None or "shutting down" not in passes["map"].error:
-                    break
-                # ORB-SLAM3 sometimes dies saving its atlas (threads still at work
-                # on the map); a run is not deterministic, so a second one usually saves
-                result.warnings.append(f"{passes['map'].error.split(';')[0]}; mapping again")
-                if attempt + 1 < MAP_ATTEMPTS:
-                    passes.pop("map")
-            if passes["map"].error is None and atlas.is_file():
-                passes["localize"], infos["localize"] = run_pass(job("localize", None, ATLAS_NAME), "slam: localize", progress)
-            elif passes["map"].error is None:
-                result.warnings.append("ORB-SLAM3 saved no atlas after the mapping pass; the trajectory is the mapping pass's")
-        else:
-            passes["track"], infos["track"] = run_pass(job("track", None, None), "slam: track", progress)
-        for name, inf in infos.items():
-            if inf.get("save_failed"):
-                result.warnings.append(f"{inf['save_failed']}: the {name} pass's poses are those of tracking time")
-        final_name = "localize" if "localize" in passes else next(reversed(passes))
+        settings = work / "orbslam3.yaml"
+        io.write_orbslam_settings(settings, width=width, height=height, fps=fps, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
+                                  k=tuple(cam.k), T_imu_cam=T_imu_cam, gyro_noise=noise.gyro_noise_density,
+                                  accel_noise=noise.accel_noise_density, gyro_walk=noise.gyro_random_walk,
+                                  accel_walk=noise.accel_random_walk, imu_rate_hz=cfg.imu.rate_hz, n_features=features)
+        names = ("map", "localize") if map_first else ("track",)
+        crash = os.environ.get(CRASH_ENV)
+        job = SlamJob(str(video.resolve()), str(settings), str(voc), str(work), str(work / "orbslam3.log"), "trajectory.txt",
+                      inertial, t_frames, len(names), imu, T_imu_cam, mask, int(crash) if crash else None,
+                      pace / fps if pace > 0 else 0.0)
+        laps, info = run_laps(job, names, progress)
+        passes = dict(zip(names, laps))
+        if info.get("save_failed"):
+            result.warnings.append(f"{info['save_failed']}: the poses are those of tracking time")
+        final_name = list(passes)[-1]  # the lap the child reached
         if final_name == "localize" and passes["localize"].error and passes["map"].error is None:
-            # the mapping pass is whole: it is ORB-SLAM3's trajectory in one pass, kept rather than lost
-            # (seen: with an IMU, ORB-SLAM3 dies on the first frame after loading an atlas of uninitialised maps)
-            result.warnings.append(f"{passes['localize'].error}; the trajectory is the mapping pass's")
+            # the mapping lap is whole: it is ORB-SLAM3's trajectory in one pass, kept rather than lost
+            result.warnings.append(f"{passes['localize'].error}; the trajectory is the mapping lap's")
             final_name = "map"
         final = passes[final_name]
-        logs = {name: (work / f"{name}.log").read_text(errors="replace") for name in passes if (work / f"{name}.log").is_file()}
+        log = work / "orbslam3.log"
+        logs = {"orbslam3.log": log.read_text(errors="replace")} if log.is_file() else {}
         for p in passes.values():
             if p.error:
-                p.error = _rename_log(p.error, work, out)
-        result.passes = {name: {**pass_summary(p), "imu_initialized": infos[name].get("imu_initialized"),
-                                "poses_from": "saved trajectory" if infos[name].get("saved_poses") else "tracking"}
-                         for name, p in passes.items()}
+                p.error = p.error.replace(str(log), str(out / "orbslam3.log"))
+        result.passes = {name: {**pass_summary(p), "imu_initialized": info.get("imu_initialized"),
+                                "poses_from": "saved trajectory" if info.get("saved_poses", [0] * len(names))[k] else "tracking"}
+                         for k, (name, p) in enumerate(passes.items())}
         result.tracked_fraction = result.passes[final_name]["tracked_fraction"]
         result.map_resets = result.passes[final_name]["map_resets"]
         result.ms_per_frame = result.passes[final_name]["ms_per_frame_median"]
@@ -655,21 +665,14 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
             write_pass(paths[0], paths[1], t_frames, final)
             io.write_json(paths[2], meta)
             for name, text in logs.items():
-                io.write_text(d / f"orbslam3_{name}.log", text)
-                paths.append(d / f"orbslam3_{name}.log")
+                io.write_text(d / name, text)
+                paths.append(d / name)
         result.outputs = io.final_paths(stage, session.output, paths)
     if crashed:
         e = crashed[0]
         raise SlamError(f"{e.error}; the {final.done} frames it reported are in "
                         f"{out / 'camera_trajectory.csv'} ({final.tracked.sum()} tracked)")
     return result
-
-
-def _rename_log(msg: str, work: Path, out: Path) -> str:
-    """The child's log as the user finds it: work/NAME.log is output/slam-MODE/orbslam3_NAME.log."""
-    import re
-
-    return re.sub(re.escape(str(work)) + r"/(\w+)\.log", lambda m: str(out / f"orbslam3_{m.group(1)}.log"), msg)
 
 
 def pass_summary(p: PassResult) -> dict:
