@@ -49,8 +49,9 @@ MODES = ("mono-inertial", "mono")
 DEFAULT_PACE = 3.0
 DEFAULT_FEATURES = 1250
 #: seconds of session clock between the mapping lap's last frame and the second
-#: lap's first (ORB-SLAM3 needs increasing timestamps; under its 3 s relocalisation window)
-LAP_GAP_S = 1.0
+#: lap's first: ORB-SLAM3 needs increasing timestamps, and with an IMU it
+#: resets the active map at a jump of more than 1 s (Tracking::Track)
+LAP_GAP_S = 0.5
 #: ORB-SLAM3's Tracking::eTrackingState values
 STATE_NOT_INITIALIZED, STATE_OK, STATE_RECENTLY_LOST, STATE_LOST, STATE_OK_KLT = 1, 2, 3, 4, 5
 TRACKED_STATES = (STATE_OK, STATE_OK_KLT)
