@@ -94,8 +94,8 @@ def test_a_stage_killed_before_its_commit_leaves_the_last_complete_set(quick_ses
     _sentinel(out, files)
     if point == "staged":  # every file written to the staging folder, none moved yet
         rc = run_agrumi(stage, str(s), env={"AGRUMI_KILL_AT": "staged"})
-    elif stage in ("localize", "track"):  # killed in the middle of the work (about half-way: each takes 5-7 s here)
-        rc = run_agrumi(stage, str(s), kill_when=_after(2.5 if stage == "localize" else 3.5))
+    elif stage in ("localize", "track"):  # killed half-way through the work, by its own progress (a timer missed it on a fast machine)
+        rc = run_agrumi(stage, str(s), env={"AGRUMI_KILL_AT": "work:0.5"})
     else:  # in the middle of the detection, the staging folder made
         rc = run_agrumi(stage, str(s), kill_when=_staging_started(out, after_s=1.0))
     assert rc == -signal.SIGKILL
@@ -103,11 +103,6 @@ def test_a_stage_killed_before_its_commit_leaves_the_last_complete_set(quick_ses
     run_agrumi("check", str(s))
     assert set(_state(out, files).values()) == {"old"}
     assert _leftovers(out) == []
-
-
-def _after(s: float):
-    t0 = time.monotonic()
-    return lambda: time.monotonic() - t0 >= s
 
 
 def test_an_export_killed_while_writing_images_leaves_the_last_dataset_and_plans(quick_session, tmp_path):

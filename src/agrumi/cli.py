@@ -30,6 +30,7 @@ from rich.table import Table
 from . import __version__
 from .errors import AgrumiError, InputError
 from .progress import ProgressFn, no_progress
+from .io.staging import killing_progress
 
 class _OneLineErrors(typer.core.TyperGroup):
     """Usage errors (a bad option value, a missing argument) as one line on
@@ -117,7 +118,7 @@ def _run(quiet: bool, fn, *args, **kwargs):
     line and exit 1 (``AGRUMI_DEBUG=1``: the traceback too)."""
     try:
         with _progress(quiet) as progress:
-            return fn(*args, progress=progress, **kwargs)
+            return fn(*args, progress=killing_progress(progress), **kwargs)
     except AgrumiError as e:
         if os.environ.get("AGRUMI_DEBUG"):
             raise

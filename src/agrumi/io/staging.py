@@ -33,7 +33,9 @@ from .files import check_can_write, is_leftover, make_dirs, owner_tag, read_json
 STAGING_PREFIX = ".staging."
 COMMIT = "COMMIT"
 #: test hook: ``AGRUMI_KILL_AT=staged`` or ``commit:K`` SIGKILLs the process
-#: there (after the files are staged; after K renames), for the kill tests
+#: there (after the files are staged; after K renames); ``work:F`` when a
+#: progress report first reaches the fraction F of its total (``killing_progress``),
+#: in the middle of a stage's work whatever the machine's speed. For the kill tests
 KILL_ENV = "AGRUMI_KILL_AT"
 
 
@@ -42,6 +44,28 @@ def _fault_point(name: str) -> None:
         import signal
 
         os.kill(os.getpid(), signal.SIGKILL)
+
+
+def killing_progress(progress):
+    """``progress`` itself, or with ``AGRUMI_KILL_AT=work:F`` a wrapper that
+    SIGKILLs the process at the first report at or past F of its total."""
+    point = os.environ.get(KILL_ENV, "")
+    if not point.startswith("work:"):
+        return progress
+    fraction = float(point.split(":", 1)[1])
+
+    def report(label: str, done: int, total: int) -> None:
+        progress(label, done, total)
+        if total > 0 and done > 0 and done >= fraction * total:
+            import signal
+
+            # the stage's worker processes die with it, as with a kill of the job
+            # (only when it leads its own process group, as the tests start it)
+            if os.getpgrp() == os.getpid():
+                os.killpg(os.getpid(), signal.SIGKILL)
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    return report
 
 
 def recover_outputs(output: Path) -> list[str]:
