@@ -18,7 +18,6 @@ from agrumi.view import (  # noqa: E402
     _Writer,
     check_recording,
     gap_spans,
-    level_from_world,
     phase_per_frame,
     read_recording,
     recorded,
@@ -165,8 +164,10 @@ def test_without_rerun_one_line_error(quick_session, tmp_path, monkeypatch):
 
 def test_math():
     """The levelling rotation takes -g to +z; gaps and phases follow their inputs."""
+    from agrumi.geometry import level_rotation
+
     g = np.array([1.0, -9.0, 3.0])
-    R = level_from_world(g)
+    R = level_rotation(g)
     np.testing.assert_allclose(R @ (-g / np.linalg.norm(g)), [0, 0, 1], atol=1e-12)
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
     t = np.arange(10) / 10

@@ -42,7 +42,7 @@ from .fusion import (
     check_overlap,
     initial_gravity,
 )
-from .geometry import skew
+from .geometry import level_rotation, skew
 from .imu import GRAVITY_M_S2, noise_std_discrete
 
 N_RL = 15
@@ -84,12 +84,6 @@ def euler_rate_matrix(rpy: np.ndarray) -> np.ndarray:
     _, p, y = rpy
     cp, sp, cy, sy = np.cos(p), np.sin(p), np.cos(y), np.sin(y)
     return np.array([[cy * cp, -sy, 0.0], [sy * cp, cy, 0.0], [-sp, 0.0, 1.0]])
-
-
-def level_rotation(g_world: np.ndarray) -> np.ndarray:
-    """R_L_W: the smallest rotation that takes the world's gravity to -z."""
-    R, _ = Rotation.align_vectors([[0.0, 0.0, -1.0]], [g_world / np.linalg.norm(g_world)])
-    return R.as_matrix()
 
 
 def pose_measurements_rl(meas: PoseMeasurements, T_imu_cam: np.ndarray, R_lw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -78,3 +78,12 @@ def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     Rd = np.swapaxes(R_a, -1, -2) @ R_b
     c = (np.trace(Rd, axis1=-2, axis2=-1) - 1.0) / 2.0
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def level_rotation(g_world: np.ndarray) -> np.ndarray:
+    """R_L_W: the smallest rotation that takes the world's gravity to -z (a
+    level frame, z up)."""
+    from scipy.spatial.transform import Rotation
+
+    R, _ = Rotation.align_vectors([[0.0, 0.0, -1.0]], [g_world / np.linalg.norm(g_world)])
+    return R.as_matrix()

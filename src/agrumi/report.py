@@ -26,7 +26,7 @@ from urllib.parse import quote
 
 from . import __version__
 from .errors import AgrumiError
-from .io import read_json, read_rig_json, read_segments, write_text
+from .io import read_if_present, read_json, read_rig_json, read_segments, write_text
 
 REPORT_NAME = "report.html"
 #: the stages in pipeline order (a stage not named here comes after them)
@@ -137,16 +137,10 @@ class _Reader:
     def get(self, name: str, reader=read_json) -> tuple[Any, str | None]:
         """(contents, None), (None, None) when the file is absent, or (None, the
         error) when it cannot be read."""
-        p = self.output / name
-        if not p.is_file():
-            return None, None
-        try:
-            data = reader(p)
-        except (AgrumiError, OSError, ValueError, TypeError) as e:
-            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        data, msg = read_if_present(self.output / name, reader)
+        if msg is not None:
             self.problems.append(f"output/{name} could not be read: {msg}")
-            return None, msg
-        return data, None
+        return data, msg
 
 
 def _session_location(session_path: str | Path) -> tuple[Path, Path, str, str | None, str | None]:

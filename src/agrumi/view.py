@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from . import io
-from .errors import AgrumiError, InputError
-from .geometry import invert
+from .errors import InputError
+from .geometry import invert, level_rotation
 from .progress import ProgressFn, no_progress
 
 #: defaults of ``agrumi view``: every 2nd frame of each video, longest side 640 px
@@ -68,21 +68,6 @@ class ViewResult:
 
 
 # -- pure math ---------------------------------------------------------------------------
-def level_from_world(gravity_world: np.ndarray | None) -> np.ndarray:
-    """(3,3) rotation taking the world frame (the tag under cam0, not level) to
-    a frame whose +z is up: the smallest rotation taking -g to +z. Identity
-    without a gravity estimate."""
-    if gravity_world is None:
-        return np.eye(3)
-    up = -np.asarray(gravity_world, float) / np.linalg.norm(gravity_world)
-    z = np.array([0.0, 0.0, 1.0])
-    v, c = np.cross(up, z), float(up @ z)
-    if np.linalg.norm(v) < 1e-12:
-        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
-    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + K + K @ K / (1 + c)  # Rodrigues for the two unit vectors
-
-
 def decimated(n_frames: int, every: int) -> np.ndarray:
     """The frame indices logged of a video of ``n_frames``: 0, every, 2 every, ..."""
     return np.arange(0, n_frames, every)
@@ -131,38 +116,30 @@ class _Found:
     def __init__(self, notes: list[str]):
         self.notes = notes
 
-    def get(self, path: Path, reader, what: str):
-        if not path.is_file():
+    def get(self, path: Path, reader, what: str, missing_note: bool = True):
+        data, error = io.read_if_present(path, reader)
+        if error is not None:
+            self.notes.append(f"{what} not shown: {error}")
+        elif data is None and missing_note:
             self.notes.append(f"no {what} ({path.name} not found)")
-            return None
-        try:
-            return reader(path)
-        except AgrumiError as e:
-            self.notes.append(f"{what} not shown: {e}")
-            return None
+        return data
 
 
-def camera_offsets(output: Path, rig_offsets: dict[str, float | None]) -> dict[str, float]:
+def camera_offsets(time_offsets: dict | None, rig_offsets: dict[str, float | None]) -> dict[str, float]:
     """{camera: clock offset (s)}, session time = camera time + offset: track's
-    estimate (time_offsets.json), else rig.json's; a camera with neither is left out."""
+    estimate (``time_offsets.json``'s contents), else rig.json's; a camera with
+    neither is left out."""
     out = {k: v for k, v in rig_offsets.items() if v is not None}
-    p = output / "time_offsets.json"
-    if p.is_file():
-        for name, c in (io.read_json(p).get("cameras") or {}).items():
-            if isinstance(c, dict) and c.get("clock_offset_s") is not None:
-                out[name] = float(c["clock_offset_s"])
+    cams = (time_offsets or {}).get("cameras") if isinstance(time_offsets, dict) else None
+    for name, c in (cams or {}).items():
+        if isinstance(c, dict) and c.get("clock_offset_s") is not None:
+            out[name] = float(c["clock_offset_s"])
     return out
 
 
 def rig_path(output: Path) -> Path:
     """The rig the trajectory was made with: track's re-posed one if it wrote it."""
     return output / "rig_refined.json" if (output / "rig_refined.json").is_file() else output / "rig.json"
-
-
-def _gravity(output: Path) -> np.ndarray | None:
-    p = output / "time_offsets.json"
-    g = io.read_json(p).get("gravity_world_m_s2") if p.is_file() else None
-    return None if g is None else np.asarray(g, float)
 
 
 # -- writing ---------------------------------------------------------------------------------
@@ -263,23 +240,17 @@ class _Writer:
     def run(self) -> None:
         rr, cfg = self.rr, self.session.config
         self.static("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP)
-        try:
-            gravity = _gravity(self.out)
-        except AgrumiError as e:
-            gravity = None
-            self.res.notes.append(f"gravity not read: {e}")
-        if gravity is None:
+        # time_offsets.json once: the gravity levels the view, the clock offsets place the cameras' frames
+        offsets_file = self.found.get(self.out / "time_offsets.json", io.read_json, "clock offsets", missing_note=False)
+        g = offsets_file.get("gravity_world_m_s2") if isinstance(offsets_file, dict) else None
+        if g is None:
             self.res.notes.append("no gravity estimate (time_offsets.json, agrumi track): world/rig is not levelled")
-        self.static("world/rig", rr.Transform3D(mat3x3=level_from_world(gravity)))
+        self.static("world/rig", rr.Transform3D(mat3x3=np.eye(3) if g is None else level_rotation(np.asarray(g, float))))
         segments = self.found.get(self.out / "segments.json", io.read_segments, "task spans")
         self._signals(segments)
         self._tasks(segments)
         rig = self.found.get(rig_path(self.out), io.read_rig_json, "camera poses")
-        try:
-            offsets = camera_offsets(self.out, {k: v[1] for k, v in (rig or {}).items()})
-        except AgrumiError as e:
-            offsets = {}
-            self.res.notes.append(f"clock offsets not read: {e}")
+        offsets = camera_offsets(offsets_file, {k: v[1] for k, v in (rig or {}).items()})
         for name in cfg.external_cameras:
             if name not in offsets:
                 self.res.notes.append(f"{name}: no clock offset (agrumi track): its frames are on {name}_frame only")
@@ -600,7 +571,8 @@ def check_recording(rec: dict, session_path: str | Path, every: int = DEFAULT_EV
 
     video("onboard/image", session.path(cfg.onboard.video), ONBOARD_FRAME, 0.0)
     rig = io.read_rig_json(rig_path(out)) if rig_path(out).is_file() else {}
-    offsets = camera_offsets(out, {k: v[1] for k, v in rig.items()})
+    offsets = camera_offsets(io.read_if_present(out / "time_offsets.json", io.read_json)[0],
+                             {k: v[1] for k, v in rig.items()})
     for name, cam in cfg.external_cameras.items():
         video(f"world/rig/cameras/{name}/image", session.path(cam.video), f"{name}_frame", offsets.get(name))
     for entity, name in (("world/rig/trajectory/camera", "trajectory.tum"), ("world/rig/trajectory/tcp", "tcp_trajectory.tum")):

@@ -27,6 +27,7 @@ from .files import (  # noqa: F401
     remove_leftovers,
     atomic_path,
     read_csv,
+    read_if_present,
     read_json,
     read_yaml,
     write_csv,

@@ -183,6 +183,22 @@ def _read_text(path: Path) -> str:
         raise FormatError(f"{path}: not a text file ({e.__class__.__name__})") from None
 
 
+def read_if_present(path: str | Path, reader) -> tuple[Any, str | None]:
+    """``reader(path)`` for an output that may not exist yet: (contents, None),
+    (None, None) when the file is absent, or (None, the error's first line)
+    when it cannot be read. For what shows whatever a session has (the
+    reports, ``agrumi view``): an unreadable file is said, never a traceback."""
+    from ..errors import AgrumiError
+
+    path = Path(path)
+    if not path.is_file():
+        return None, None
+    try:
+        return reader(path), None
+    except (AgrumiError, OSError, ValueError, TypeError) as e:
+        return None, (str(e).splitlines()[0] if str(e) else type(e).__name__)
+
+
 def read_json(path: str | Path) -> Any:
     path = Path(path)
     text = _read_text(path)
