@@ -29,7 +29,7 @@ def test_imu_chunks_give_each_frame_the_samples_since_the_previous_one():
         chunk = t_imu[b[i]:b[i + 1]]
         assert np.all(chunk > t_frames[i - 1]) and np.all(chunk <= t_frames[i] + 1e-12)
         assert 3 <= len(chunk) <= 4  # 200 / 60 samples a frame
-    # the first frame gets the period before it (ORB-SLAM3 dies on none after loading an atlas)
+    # the first frame gets the period before it (ORB-SLAM3 warns on none; it died on none after an atlas load)
     t_imu2 = np.arange(-0.1, 1.0, 1 / 200)
     b2 = imu_chunks(t_imu2, t_frames)
     first = t_imu2[b2[0]:b2[1]]
@@ -84,12 +84,11 @@ def test_settings_are_orbslam3s_format(tmp_path):
     path = tmp_path / "s.yaml"
     io.write_orbslam_settings(path, width=960, height=720, fps=59.94, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, k=cam.k,
                               T_imu_cam=np.eye(4), gyro_noise=1.5e-3, accel_noise=1.7e-2, gyro_walk=5e-5, accel_walk=5.5e-3,
-                              imu_rate_hz=200, n_features=1500, save_atlas="a", load_atlas="b")
+                              imu_rate_hz=200, n_features=1500)
     text = path.read_text()
     assert text.startswith("%YAML:1.0\n")
     assert 'Camera.type: "KannalaBrandt8"' in text
     assert "IMU.Frequency: 200.000" in text  # a real: "200" stops ORB-SLAM3 ("must be a real number")
-    assert 'System.SaveAtlasToFile: "a"' in text and 'System.LoadAtlasFromFile: "b"' in text
     import cv2
 
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)  # OpenCV's reader, which ORB-SLAM3 uses

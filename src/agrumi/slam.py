@@ -45,7 +45,7 @@ MODES = ("mono-inertial", "mono")
 #: in threads beside its tracking; on 2 cores at the video's own rate (1) its
 #: mapping fell behind. A quick session's two tasks in hand runs (Sim(3), one
 #: pass, the machine loaded alike): 206 and 123 mm at 1, 221 and 12 mm at 3; mapped
-#: first at 3, 59 and 4 mm
+#: first at 3 (the atlas design, before the two laps), 59 and 4 mm
 DEFAULT_PACE = 3.0
 DEFAULT_FEATURES = 1250
 #: seconds of session clock between the mapping lap's last frame and the second
@@ -75,7 +75,8 @@ def imu_chunks(t_imu: np.ndarray, t_frames: np.ndarray) -> np.ndarray:
     """(N+1,) bounds: frame i gets the IMU samples ``bounds[i]:bounds[i+1]``, those
     with times in (t_{i-1}, t_i], as ORB-SLAM3 preintegrates between frames. The
     first frame gets those of one frame period before it: ORB-SLAM3 warns on a
-    frame with none, and dies on one after loading an atlas."""
+    frame with none (and died on one after loading an atlas, when agrumi slam
+    still loaded one)."""
     hi = np.searchsorted(t_imu, t_frames, side="right")
     dt = t_frames[1] - t_frames[0] if len(t_frames) > 1 else 0.0
     first = np.searchsorted(t_imu, t_frames[0] - dt, side="right")
@@ -186,6 +187,7 @@ def _child(job: SlamJob, conn) -> None:
             batch = []
             conn.send(("lap", lap))
             time.sleep(1.0)  # let local mapping finish the first lap's last keyframes
+        # decoded and masked again each lap: holding the frames would grow with the session
         with VideoReader(job.video) as r:
             for i, img in enumerate(r.frames(gray=True, threads=1)):
                 if i >= n:

@@ -24,15 +24,13 @@ def _matrix(name: str, m: np.ndarray) -> str:
 
 def write_orbslam_settings(path: str | Path, *, width: int, height: int, fps: float, fx: float, fy: float, cx: float, cy: float,
                            k: tuple[float, float, float, float], T_imu_cam: np.ndarray, gyro_noise: float, accel_noise: float,
-                           gyro_walk: float, accel_walk: float, imu_rate_hz: float, n_features: int,
-                           save_atlas: str | None = None, load_atlas: str | None = None) -> None:
+                           gyro_walk: float, accel_walk: float, imu_rate_hz: float, n_features: int) -> None:
     """ORB-SLAM3's settings file (format 1.0, ``Settings.cc``): the on-board fisheye
     as ``KannalaBrandt8`` (the same model as OpenCV's fisheye and UMI's
     calibration), the IMU as ``IMU.T_b_c1`` (the camera in the IMU frame) with
     continuous-time noise densities (ORB-SLAM3 scales them by the rate), the
-    ORB extractor, and the atlas to save at shutdown or load at start-up
-    (names without ``.osa``, relative to the process's working folder: ORB-SLAM3
-    prepends ``./`` and appends ``.osa``)."""
+    ORB extractor. No atlas is saved or loaded (``agrumi slam`` maps first
+    by feeding the video twice to one ORB-SLAM3)."""
     lines = ["%YAML:1.0", 'File.version: "1.0"', 'Camera.type: "KannalaBrandt8"']
     lines += [f"Camera1.{n}: {v:.9f}" for n, v in (("fx", fx), ("fy", fy), ("cx", cx), ("cy", cy))]
     lines += [f"Camera1.k{i + 1}: {v:.12g}" for i, v in enumerate(k)]
@@ -47,10 +45,6 @@ def write_orbslam_settings(path: str | Path, *, width: int, height: int, fps: fl
     lines += ["Viewer.KeyFrameSize: 0.05", "Viewer.KeyFrameLineWidth: 1.0", "Viewer.GraphLineWidth: 0.9",
               "Viewer.PointSize: 2.0", "Viewer.CameraSize: 0.08", "Viewer.CameraLineWidth: 3.0",
               "Viewer.ViewpointX: 0.0", "Viewer.ViewpointY: -0.7", "Viewer.ViewpointZ: -3.5", "Viewer.ViewpointF: 500.0"]
-    if save_atlas:
-        lines.append(f'System.SaveAtlasToFile: "{save_atlas}"')
-    if load_atlas:
-        lines.append(f'System.LoadAtlasFromFile: "{load_atlas}"')
     write_text(path, "\n".join(lines) + "\n")
 
 
