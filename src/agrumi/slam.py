@@ -40,12 +40,21 @@ from .config import Session, load_session
 from .errors import AgrumiError, InputError
 from .progress import ProgressFn, no_progress
 
+#: Mono-inertial never initialised its IMU in benchmarks/slam.py. A lead, from
+#: hand runs on quick seed 10 (one lap): each of its 28 map resets followed
+#: "Fail to track local map!". Before IMU initialisation ORB-SLAM3's
+#: mono-inertial tracking needs 50 inliers a frame (Tracking::TrackLocalMap;
+#: mono 30) and a loss resets the map; in the monocular run 3.8 % of frames
+#: tracked fewer than 50 points. At 2500 features: 14 resets, still no IMU.
 MODES = ("mono-inertial", "mono")
 #: frames are fed no faster than this many frame periods apart. ORB-SLAM3 maps
 #: in threads beside its tracking; on 2 cores at the video's own rate (1) its
 #: mapping fell behind. A quick session's two tasks in hand runs (Sim(3), one
 #: pass, the machine loaded alike): 206 and 123 mm at 1, 221 and 12 mm at 3; mapped
-#: first at 3 (the atlas design, before the two laps), 59 and 4 mm
+#: first at 3 (the atlas design, before the two laps), 59 and 4 mm. Where the first
+#: task fails, the early map is wrong: scales (Sim(3) per window) of 7 and 58
+#: over the 140 frames after the map's start on quick seed 10, 48.7 after, where
+#: it was within 2-4 mm
 DEFAULT_PACE = 3.0
 DEFAULT_FEATURES = 1250
 #: seconds of session clock between the mapping lap's last frame and the second
