@@ -1,14 +1,43 @@
 """Shared fixtures: one simulated quick session for the whole run, and the
-read-only reference data in ../shared/data (tests using it skip without it)."""
+read-only reference data in ../shared/data (tests using it skip without it).
+
+The suite runs in pytest-xdist's workers (pyproject's addopts), one test file
+per worker at a time. A session fixture would then be computed once per
+worker, so the expensive ones are made once per run by whichever worker asks
+first, under a file lock, and read back by the others (``_once``). Every test
+treats them as read-only: a test that runs a stage works on a copy
+(builders.copy_session), or it would race the tests reading them in the
+other worker."""
 
 from __future__ import annotations
 
+import fcntl
+import os
+import pickle
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Order the files for xdist's workers: first one that makes both shared
+    sessions (the demo and the dropout session), then the files that need
+    neither, which the other worker runs meanwhile instead of waiting on the
+    lock, then the rest. Within a file the order is unchanged."""
+    shared = ("demo_result", "dropout_session")
+    files: dict[str, list] = {}
+    for it in items:
+        files.setdefault(it.nodeid.split("::")[0], []).append(it)
+
+    def needs(f):
+        return {n for it in files[f] for n in shared if n in it.fixturenames}
+
+    first = [f for f in files if needs(f) == set(shared)][:1]
+    free = [f for f in files if not needs(f)]
+    items[:] = [it for f in first + free + [f for f in files if f not in first and f not in free] for it in files[f]]
 
 
 @pytest.fixture(scope="session")
@@ -24,20 +53,52 @@ def shared_data() -> Path:
 QUICK_SEED = 10
 
 
+def _once(tmp_path_factory, name: str, make):
+    """``make(folder)`` run once per test run, its (picklable) result shared by
+    every xdist worker: the first to ask makes it under a lock, the rest load it."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:  # one process: nothing to share
+        return make(tmp_path_factory.mktemp(name))
+    root = tmp_path_factory.getbasetemp().parent  # this run's folder, above every worker's own
+    done = root / f"{name}.pickle"
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not done.exists():
+            folder = root / name
+            folder.mkdir()
+            tmp = done.with_suffix(".partial")
+            tmp.write_bytes(pickle.dumps(make(folder)))
+            tmp.rename(done)
+    return pickle.loads(done.read_bytes())
+
+
 @pytest.fixture(scope="session")
 def demo_result(tmp_path_factory):
     """The demo entry point run once on the quick preset (QUICK_SEED)."""
-    import shutil
 
-    from agrumi.pipeline import run_demo
+    def make(root):
+        import shutil
 
-    root = tmp_path_factory.mktemp("sessions")
-    r = run_demo(root / f"quick-seed{QUICK_SEED}", preset="quick", seed=QUICK_SEED)
-    # the outputs as the demo left them: other tests rerun stages on the shared
-    # session (calibrate-rig without --refine, segment --clips), which tests of
-    # agrumi run's records must not see
-    shutil.copytree(r.session / "output", root / "pristine-output")
-    return r
+        from agrumi.pipeline import run_demo
+
+        r = run_demo(root / f"quick-seed{QUICK_SEED}", preset="quick", seed=QUICK_SEED)
+        # the outputs as the demo left them, for the tests of agrumi run's
+        # records and for copies (a guard below checks that no test changed
+        # the session's own)
+        shutil.copytree(r.session / "output", root / "pristine-output")
+        return r
+
+    r = _once(tmp_path_factory, "sessions", make)
+    yield r
+    # the guard: every test left the shared session's outputs as the demo wrote them
+    now, then = _tree_digest(r.session / "output"), _tree_digest(r.session.parent / "pristine-output")
+    changed = sorted(k for k in now.keys() | then.keys() if now.get(k) != then.get(k))
+    assert not changed, f"a test changed {r.session / 'output'} ({', '.join(changed[:5])}): run stages on a copy (builders.copy_session)"
+
+
+def _tree_digest(root: Path) -> dict[str, str]:
+    import hashlib
+
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 @pytest.fixture(scope="session")
@@ -57,6 +118,9 @@ def dropout_session(tmp_path_factory) -> Path:
     """Quick preset, seed 2, finger markers unreadable in 20 % of frames,
     rendered by the library on every core (test_segment segments it,
     test_cli renders it again on one core and compares the bytes)."""
-    from agrumi.sim.session import simulate
+    def make(root):
+        from agrumi.sim.session import simulate
 
-    return simulate(tmp_path_factory.mktemp("seg") / "dropout", "quick", seed=2, finger_dropout=0.2).path
+        return simulate(root / "dropout", "quick", seed=2, finger_dropout=0.2).path
+
+    return _once(tmp_path_factory, "seg", make)

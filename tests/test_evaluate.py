@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from builders import write_motive_take
+from builders import copy_session, write_motive_take
 
 from agrumi.cli import app
 from agrumi.errors import AgrumiError, FormatError
@@ -110,13 +110,13 @@ def test_per_task_numbers_match_a_direct_computation(demo_result):
     assert max(t["translation_m"]["rmse"] for t in rows["rl"]["tasks"]) > max(t["translation_m"]["rmse"] for t in rows["smoother"]["tasks"])
 
 
-def test_evaluate_reads_orbslam_and_other_estimates(demo_result, tmp_path):
+def test_evaluate_reads_orbslam_and_other_estimates(quick_session, pristine_output, tmp_path):
     """An ORB-SLAM3 camera_trajectory.csv in its own frame and clock (shifted by
     0.25 s, lost rows included) is aligned, its offset estimated, and scored
     like the smoother it was made from; an extra TUM estimate too."""
     from agrumi.io import read_tum, write_umi_camera_trajectory
 
-    root = demo_result.session
+    root = copy_session(quick_session, pristine_output, tmp_path / "s")  # evaluate writes: on a copy
     t, xyz, q = read_tum(root / "output/trajectory.tum")
     G = Rotation.from_euler("z", 40, degrees=True)
     lost = np.zeros(len(t), bool)
@@ -262,13 +262,13 @@ def test_hand_eye_is_recovered():
     assert np.degrees(Rotation.from_matrix(T[:3, :3] @ X[:3, :3].T).magnitude()) < 0.1
 
 
-def test_evaluate_against_mocap_of_a_rigid_body(demo_result, tmp_path):
+def test_evaluate_against_mocap_of_a_rigid_body(quick_session, pristine_output, tmp_path):
     """A mocap file of markers 12 cm off the camera (Motive-like: the rigid
     body's pose, not the camera's): with the hand-eye given, evaluate gives the
     ground truth's numbers; estimated, it finds the offset within 1 cm and 1 deg."""
     from agrumi.io import read_tum
 
-    root = demo_result.session
+    root = copy_session(quick_session, pristine_output, tmp_path / "s")
     t, xyz, q = read_tum(s_gt(root))
     X = np.eye(4)
     X[:3, :3] = Rotation.from_euler("xyz", [0, 20, 90], degrees=True).as_matrix()

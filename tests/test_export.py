@@ -30,6 +30,15 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> float:
 
 
 @pytest.fixture(scope="module")
+def quick_session(quick_session, pristine_output, tmp_path_factory):
+    """This file's own copy of the shared session: a UMI export writes UMI's
+    output/umi/ (the dataset plan, the demos' links) into the session."""
+    from builders import copy_session
+
+    return copy_session(quick_session, pristine_output, tmp_path_factory.mktemp("export") / "s")
+
+
+@pytest.fixture(scope="module")
 def umi_export(quick_session, tmp_path_factory):
     out = tmp_path_factory.mktemp("export") / "dataset.zarr.zip"
     return run_export([quick_session], out, "umi"), out

@@ -55,17 +55,21 @@ def test_pupil_apriltags_reproduces_the_reference_corners(shared_data):
 
 
 @pytest.fixture(scope="module")
-def rig_run(quick_session):
-    """calibrate-rig --refine and localize on the quick session."""
+def rig_run(quick_session, pristine_output, tmp_path_factory):
+    """calibrate-rig, then calibrate-rig --refine and localize, on a copy of the
+    quick session (its ``session``: the shared one is read-only)."""
+    from builders import copy_session
+
     from agrumi.localize import run_localize
     from agrumi.rig import run_calibrate_rig
 
-    plain = run_calibrate_rig(quick_session)
+    s = copy_session(quick_session, pristine_output, tmp_path_factory.mktemp("rig") / "s")
+    plain = run_calibrate_rig(s)
     nm = dict(plain.rig)
-    refined = run_calibrate_rig(quick_session, refine=True)
-    loc = run_localize(quick_session, detections=refined.body_detections)
-    truth = {n: T for n, (T, _) in read_rig_json(quick_session / "groundtruth/rig.json").items()}
-    return {"nm": nm, "plain": plain, "refined": refined, "loc": loc, "truth": truth}
+    refined = run_calibrate_rig(s, refine=True)
+    loc = run_localize(s, detections=refined.body_detections)
+    truth = {n: T for n, (T, _) in read_rig_json(s / "groundtruth/rig.json").items()}
+    return {"nm": nm, "plain": plain, "refined": refined, "loc": loc, "truth": truth, "session": s}
 
 
 def test_rig_matches_the_ground_truth(rig_run):
@@ -87,7 +91,7 @@ def test_rig_matches_the_ground_truth(rig_run):
 def test_rig_json_holds_poses_and_residuals(rig_run, quick_session):
     from agrumi.io import read_json
 
-    data = read_json(quick_session / "output/rig.json")
+    data = read_json(rig_run["session"] / "output/rig.json")
     for name in ("cam0", "cam1"):
         c = data["cameras"][name]
         assert np.asarray(c["T_world_cam"]).shape == (4, 4) and c["clock_offset"] is None
@@ -136,7 +140,7 @@ def test_rig_json_holds_the_covariances_and_old_files_read(rig_run, quick_sessio
     from agrumi.io import read_json, read_rig_covariances
     from agrumi.rig import covariance_stds
 
-    path = quick_session / "output/rig.json"
+    path = rig_run["session"] / "output/rig.json"
     covs = read_rig_covariances(path)
     r = rig_run["refined"]
     assert set(covs) == {"cam0", "cam1"}
@@ -163,7 +167,7 @@ def test_heldout_selection_keeps_the_lower_score_and_records_it(rig_run, quick_s
     from agrumi.rig import HELDOUT_TOLERANCE, METHOD_BA, METHOD_NM
 
     r = rig_run["refined"]
-    data = read_json(quick_session / "output/rig.json")
+    data = read_json(rig_run["session"] / "output/rig.json")
     sel = data["selection"]
     nm, ba = sel["heldout_px_rms"][METHOD_NM], sel["heldout_px_rms"][METHOD_BA]
     assert 0.05 < ba < 1.0 and 0.05 < nm < 1.0, sel
@@ -247,7 +251,7 @@ def _localized(quick_session):
 def test_marker_poses_csv_covers_every_frame(rig_run, quick_session):
     from agrumi.video import VideoReader
 
-    poses, _ = _localized(quick_session)
+    poses, _ = _localized(rig_run["session"])
     s = load_session(quick_session)
     for cam, d in poses.items():
         with VideoReader(s.path(s.config.external_cameras[cam].video)) as r:
@@ -262,7 +266,7 @@ def test_localize_accuracy_with_two_or_more_markers(rig_run, quick_session):
     (measured 2.6 mm) and about half a degree (measured 0.59 deg; the issue's
     0.5 deg is met on the paper preset, docs/benchmarks.md); one marker alone
     is several times worse, the reason to carry several."""
-    _, loc = _localized(quick_session)
+    _, loc = _localized(rig_run["session"])
     ep = np.concatenate([v["ep"][v["n"] >= 2] for v in loc.values()])
     er = np.concatenate([v["er"][v["n"] >= 2] for v in loc.values()])
     one = np.concatenate([v["ep"][v["n"] == 1] for v in loc.values()])

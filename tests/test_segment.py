@@ -8,6 +8,7 @@ import shutil
 import numpy as np
 import pytest
 import yaml
+from builders import copy_session
 
 from agrumi.errors import InputError
 from agrumi.io import read_csv, read_json, read_tag_detection_pkl, read_tum
@@ -41,9 +42,10 @@ def check_against_truth(root, result, max_frames=2):
     return width_err, dist_err
 
 
-def test_segments_match_ground_truth(quick_session):
+def test_segments_match_ground_truth(quick_session, pristine_output, tmp_path):
     """Every task found, none spurious, boundaries within 2 frames; width within
     2 mm and storage distance within 1 cm (medians)."""
+    quick_session = copy_session(quick_session, pristine_output, tmp_path / "s")  # the shared one is read-only
     r = run_segment(quick_session)
     width_err, dist_err = check_against_truth(quick_session, r)
     assert width_err < 0.002 and dist_err < 0.01, (width_err, dist_err)
@@ -174,12 +176,14 @@ def test_outputs_do_not_depend_on_the_number_of_workers(quick_session, tmp_path,
     assert np.flatnonzero(np.isnan(rot)).tolist() == [0]  # the video's first frame only
 
 
-def test_cli_segment_with_clips_and_suggestions(quick_session):
+def test_cli_segment_with_clips_and_suggestions(quick_session, pristine_output, tmp_path):
     """`agrumi segment --clips --suggest` writes one clip per task and explains
     each suggested threshold."""
     from typer.testing import CliRunner
 
     from agrumi.cli import app
+
+    quick_session = copy_session(quick_session, pristine_output, tmp_path / "s")
 
     res = CliRunner().invoke(app, ["segment", str(quick_session), "--clips", "--suggest"])
     assert res.exit_code == 0, res.output

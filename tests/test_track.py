@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from builders import copy_session
 from typer.testing import CliRunner
 
 from agrumi.cli import app
@@ -177,11 +178,12 @@ def test_track_outputs(demo_result):
     assert off["method"] == "smoother" and len(off["gravity_world_m_s2"]) == 3
 
 
-def test_cli_track(demo_result):
-    r = CliRunner().invoke(app, ["track", str(demo_result.session), "--quiet"])
+def test_cli_track(quick_session, pristine_output, tmp_path):
+    s = copy_session(quick_session, pristine_output, tmp_path / "s")
+    r = CliRunner().invoke(app, ["track", str(s), "--quiet"])
     assert r.exit_code == 0, r.output
     assert r.output == ""
-    r = CliRunner().invoke(app, ["track", str(demo_result.session), "--method", "kalman", "--quiet"])
+    r = CliRunner().invoke(app, ["track", str(s), "--method", "kalman", "--quiet"])
     assert r.exit_code != 0 and "--method: 'kalman' is not one of smoother, eskf, rl, markers" in r.output
 
 
@@ -400,10 +402,9 @@ def test_track_repose_a_camera_that_disagrees_with_the_rig(tmp_path, quick_sessi
     from agrumi.io import write_rig_json
     from agrumi.localize import run_localize
 
-    s = load_session(quick_session)
-    base = track_errors(s, run_track(quick_session))[0]
     dst = tmp_path / "s"
     shutil.copytree(quick_session, dst)
+    base = track_errors(load_session(dst), run_track(dst))[0]  # on the copy: the shared session is read-only
     rig = read_rig_json(dst / "output/rig.json")
     knock = np.eye(4)
     knock[:3, :3] = Rotation.from_rotvec(np.radians(1.5) * np.array([0.0, 0.6, 0.8])).as_matrix()
@@ -424,8 +425,6 @@ def test_evaluate_takes_tracks_clock_offsets_while_they_are_current(tmp_path, qu
     """``evaluate`` fuses with the offsets ``track`` wrote instead of searching
     the clocks again; the trajectories are those of a fresh search, and a
     changed input makes the recorded offsets stale."""
-    from builders import copy_session
-
     import agrumi.track as track
     from agrumi.evaluate import session_estimates
 
