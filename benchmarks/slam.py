@@ -68,7 +68,8 @@ def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary
     else:
         run_demo(path, preset=preset, seed=seed, scene=sim_kwargs)
     pipeline_s = time.perf_counter() - t0
-    out = {"preset": preset, "seed": seed, "pipeline_s": pipeline_s, "methods": {}, "slam": {}, "existing": existing is not None}
+    out = {"preset": preset, "seed": seed, "pipeline_s": pipeline_s, "methods": {}, "slam": {}, "existing": existing is not None,
+           "slow": slow_fraction(path)}
     ev = json.loads((path / "output" / "evaluation.json").read_text())
     out["tasks"] = ev["tasks"]
     for m in AGRUMI_METHODS:
@@ -86,7 +87,9 @@ def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary
         meta = json.loads((path / "output" / f"slam-{mode}" / "slam.json").read_text())
         final = meta["passes"][meta["trajectory_from"]]
         row = {"error": err, "seconds": slam_s, "tracked_fraction": final["tracked_fraction"], "maps": final["maps"],
-               "ms_per_frame": final["ms_per_frame_median"], "passes": meta["passes"], "warnings": meta["warnings"]}
+               "ms_per_frame": final["ms_per_frame_median"], "passes": meta["passes"], "warnings": meta["warnings"],
+               "imu_inits": sum(p.get("imu_initializations") or 0 for p in meta["passes"].values()),
+               "imu_fraction": final.get("imu_initialized_fraction"), "log": meta.get("orbslam3_log", {})}
         try:
             e = run_evaluate(path)
             name = f"orbslam3-{mode}"
@@ -95,6 +98,21 @@ def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary
             row["tasks"], row["evaluate_error"] = None, str(ex)
         out["slam"][mode] = row
     return out
+
+
+def slow_fraction(session: Path, window_s: float = 0.5, step_m: float = 0.02) -> float:
+    """The share of the session's time at which the camera (ground truth) had
+    moved less than ``step_m`` over the last ``window_s``: a stand-in for
+    ORB-SLAM3's rule that resets a map whose IMU was initialised less than
+    10 s of moving time ago when two keyframe steps add up to under 2 cm
+    (LocalMapping::Run; a keyframe every 0.25 s assumed)."""
+    from agrumi.io import read_tum
+
+    t, xyz, _ = read_tum(session / "groundtruth" / "trajectory.tum")
+    k = int(np.searchsorted(t, t[0] + window_s))
+    if k >= len(t):
+        return float("nan")
+    return float(np.mean(np.linalg.norm(xyz[k:] - xyz[:-k], axis=1) < step_m))
 
 
 def _label(r: dict) -> str:
@@ -122,13 +140,20 @@ def table(results: list[dict], modes: list[str]) -> str:
                           f"{_mm(ts.get('task_aligned_sim3'))} / {_deg(ts.get('task_aligned_sim3'))}"]
             lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
-    lines.append("| session | mode | frames tracked | maps | ms per frame (median) | slam wall (s) | crashed |")
-    lines.append("|---|---|---|---|---|---|---|")
+    # why maps ended, from ORB-SLAM3's log over both laps (slam.LOG_EVENTS); IMU
+    # initialisations counted per frame over both laps, the IMU fraction of the kept lap
+    lines.append("| session | mode | frames tracked | maps | IMU initialisations | kept lap's frames on an IMU-initialised map | "
+                 "resets: lost before IMU init | resets: too little motion after IMU init | resets: bad IMU | "
+                 "ms per frame (median) | slam wall (s) | crashed |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         for mode in modes:
             row = r["slam"].get(mode)
             if row:
-                lines.append(f"| {_label(r)} | {mode} | {row['tracked_fraction']:.0%} | {row['maps']} | "
+                lg, inertial = row["log"], row["imu_fraction"] is not None
+                imu = (f"{row['imu_inits']} | {row['imu_fraction']:.0%} | {lg.get('lost_before_imu_init', '-')} | "
+                       f"{lg.get('not_enough_motion_after_imu_init', '-')} | {lg.get('bad_imu_reset', '-')}") if inertial else "- | - | - | - | -"
+                lines.append(f"| {_label(r)} | {mode} | {row['tracked_fraction']:.0%} | {row['maps']} | {imu} | "
                              f"{row['ms_per_frame']:.0f} | {row['seconds']:.0f} | {'yes' if row['error'] else 'no'} |")
     return "\n".join(lines)
 
@@ -175,6 +200,9 @@ def main() -> None:
         print()
         print(table(results, a.modes))
         # a "-" in the table is explained here, never left silent
+        print()
+        for r in results:
+            print(f"{_label(r)}: the camera moved under 2 cm in the last 0.5 s for {r['slow']:.0%} of the session (ground truth)")
         for r in results:
             for mode, v in r["slam"].items():
                 for what in ("error", "evaluate_error"):

@@ -48,6 +48,38 @@ def test_each_lap_is_on_a_later_clock_than_the_one_before():
     assert lap_offset(2, t) == pytest.approx(2 * lap_offset(1, t))
 
 
+def test_imu_initialisations_are_counted_per_frame_and_resets_by_their_reason():
+    """An IMU initialised, its map reset, and initialised again counts twice (the
+    state at the end alone would say once, or never); the log's reset reasons
+    are counted as ORB-SLAM3 words them."""
+    from agrumi.slam import imu_summary, log_events
+
+    on = np.array([0, 0, 1, 1, 1, 0, 0, 1, 1, 0], bool)
+    assert imu_summary(on) == {"imu_initializations": 2, "imu_initialized_fraction": 0.5}
+    assert imu_summary(np.ones(4, bool))["imu_initializations"] == 1  # initialised from the first frame
+    assert imu_summary(np.zeros(4, bool)) == {"imu_initializations": 0, "imu_initialized_fraction": 0.0}
+    assert imu_summary(None) == {"imu_initializations": None, "imu_initialized_fraction": None}  # no IMU
+    log = ("Fail to track local map!\nIMU is not or recently initialized. Reseting active map...\n"
+           "SYSTEM-> Reseting active map in monocular case\nNot enough motion for initializing. Reseting...\n"
+           "TRACK: Reset map because local mapper set the bad imu flag \nNot enough motion for initializing. Reseting...\n")
+    assert log_events(log) == {"lost_before_imu_init": 1, "not_enough_motion_after_imu_init": 2, "bad_imu_reset": 1,
+                               "lost_local_map": 1, "new_map": 0}
+
+
+def test_slam_frames_carry_the_imu_flag_and_older_files_read(tmp_path):
+    t = np.arange(4) / 60
+    args = (t, np.array([1, 2, 2, 3]), np.array([False, True, True, False]), np.zeros(4, int), np.array([0, 80, 90, 0]),
+            np.array([5.0, 6.0, 7.0, -1.0]))
+    io.write_slam_frames(tmp_path / "a.csv", *args, np.array([False, True, True, False]))
+    assert io.read_slam_frames(tmp_path / "a.csv")["imu_initialized"].tolist() == [0, 1, 1, 0]
+    io.write_slam_frames(tmp_path / "b.csv", *args)  # monocular: no IMU
+    assert io.read_slam_frames(tmp_path / "b.csv")["imu_initialized"].tolist() == [0, 0, 0, 0]
+    old = "\n".join(ln.rsplit(",", 1)[0] for ln in (tmp_path / "a.csv").read_text().splitlines()) + "\n"
+    (tmp_path / "old.csv").write_text(old)  # written before the column existed
+    d = io.read_slam_frames(tmp_path / "old.csv")
+    assert d["imu_initialized"].tolist() == [0, 0, 0, 0] and d["n_points"].tolist() == [0, 80, 90, 0]
+
+
 def test_map_indices_count_a_new_map_at_each_reinitialisation():
     s = np.array([STATE_NOT_INITIALIZED] * 3 + [STATE_OK] * 4 + [STATE_RECENTLY_LOST] * 2 + [STATE_OK] * 2
                  + [STATE_LOST, STATE_NOT_INITIALIZED, STATE_NOT_INITIALIZED, STATE_OK, STATE_NOT_INITIALIZED, STATE_OK])
@@ -243,6 +275,33 @@ def test_monocular_orbslam3_tracks_most_of_the_quick_session(slam_session, vocab
     table = markdown_table(e).split("frames tracked")[1]  # the per-task ORB-SLAM3 table, after agrumi's
     for task, st in zip(e.tasks, m["tasks"]):
         assert f"| orbslam3-mono | {task['index']} | {st['tracked_fraction']:.0%} |" in table
+
+
+@needs_orbslam3
+def test_mono_inertial_feeds_the_imu_and_records_each_imu_initialisation(slam_session, vocabulary_file):
+    """agrumi slam's default mode, one lap at the video's rate: the IMU on the
+    session clock, one row per frame, and the IMU's state per frame agreeing
+    with slam.json's count of initialisations and with ORB-SLAM3's own log.
+    How well it tracks is not asserted (docs/benchmarks.md: ORB-SLAM3's
+    early-IMU rules reset its maps on these sessions)."""
+    from agrumi.slam import LOG_EVENTS, imu_summary, run_slam
+
+    r = run_slam(slam_session, mode="mono-inertial", vocabulary=vocabulary_file, map_first=False, pace=1.0)
+    [(name, lap)] = r.passes.items()
+    assert name == "track" and lap["error"] is None and lap["frames_reported"] == lap["frames"]
+    d = slam_session / "output" / "slam-mono-inertial"
+    frames = io.read_slam_frames(d / "slam_frames.csv")
+    meta = json.loads((d / "slam.json").read_text())
+    assert meta["imu_time_offset_s"] is not None and meta["frames"] == len(frames["frame"])
+    on = frames["imu_initialized"].astype(bool)
+    assert imu_summary(on) == {k: lap[k] for k in ("imu_initializations", "imu_initialized_fraction")}
+    log = (d / "orbslam3.log").read_text()
+    assert meta["orbslam3_log"] == {k: log.count(v) for k, v in LOG_EVENTS.items()}
+    # ORB-SLAM3 began a map at least once, and every tracked row has its pose
+    assert lap["maps"] >= 1 and meta["orbslam3_log"]["new_map"] >= 1
+    rows = io.read_umi_camera_trajectory(d / "camera_trajectory.csv")
+    tracked = frames["tracked"].astype(bool)
+    assert np.array_equal(~tracked, rows["is_lost"].astype(bool))
 
 
 @needs_orbslam3

@@ -495,8 +495,10 @@ def slam(
     if quiet:
         return
     for name, p in r.passes.items():
+        imu = "" if p.get("imu_initializations") is None else \
+            f", IMU initialised {p['imu_initializations']} time(s) ({p['imu_initialized_fraction']:.0%} of frames)"
         out.print(f"{name} lap: {p['tracked']} of {p['frames']} frames tracked ({p['tracked_fraction']:.0%}), "
-                  f"{p['maps']} map(s), {p['ms_per_frame_median']:.0f} ms a frame (median)")
+                  f"{p['maps']} map(s){imu}, {p['ms_per_frame_median']:.0f} ms a frame (median)")
     out.print("Wrote " + ", ".join(str(x.name) for x in r.outputs))
 
 

@@ -40,12 +40,17 @@ from .config import Session, load_session
 from .errors import AgrumiError, InputError
 from .progress import ProgressFn, no_progress
 
-#: Mono-inertial never initialised its IMU in benchmarks/slam.py. A lead, from
-#: hand runs on quick seed 10 (one lap): each of its 28 map resets followed
-#: "Fail to track local map!". Before IMU initialisation ORB-SLAM3's
-#: mono-inertial tracking needs 50 inliers a frame (Tracking::TrackLocalMap;
-#: mono 30) and a loss resets the map; in the monocular run 3.8 % of frames
-#: tracked fewer than 50 points. At 2500 features: 14 resets, still no IMU.
+#: Why mono-inertial keeps resetting its maps (docs/benchmarks.md, "ORB-SLAM3
+#: in the loop"): two of ORB-SLAM3's own rules for a map whose IMU is new.
+#: Before the IMU is initialised a frame needs 50 inliers (Tracking::TrackLocalMap;
+#: mono 30) and a loss resets the map: the quick sessions' maps mostly end so
+#: (hand runs on quick seed 10, one lap: 28 resets, each after "Fail to track
+#: local map!"; 3.8 % of the monocular run's frames tracked under 50 points; at
+#: 2500 features 14 resets). Once it is initialised, and for the first 10 s of
+#: moving time, two keyframe steps adding up to under 2 cm reset the map
+#: ("Not enough motion for initializing", LocalMapping::Run): a picker who
+#: pauses to grasp or release does that. The state at the end of a run alone
+#: said "never initialised"; the child now records it per frame.
 MODES = ("mono-inertial", "mono")
 #: frames are fed no faster than this many frame periods apart. ORB-SLAM3 maps
 #: in threads beside its tracking; on 2 cores at the video's own rate (1) its
@@ -138,6 +143,8 @@ class PassResult:
     ms: np.ndarray
     done: int = 0  # frames the child reported
     error: str | None = None  # why the child stopped early, or None
+    #: per frame, True where the map it was tracked in had its IMU initialised (None: no IMU)
+    imu_init: np.ndarray | None = None
 
     @property
     def tracked(self) -> np.ndarray:
@@ -223,12 +230,14 @@ def _child(job: SlamJob, conn) -> None:
                         time.sleep(rest)
                 t_last = time.perf_counter()
                 T = np.asarray(res.pose_wc, float) if res.pose_valid else None
-                batch.append((lap, i, int(res.state), T, int(res.num_tracked_points), ms))
+                # per frame, since ORB-SLAM3 may initialise the IMU and then reset that map
+                # (docs/benchmarks.md): the state at the end alone said "never"
+                imu_ok = bool(job.inertial and slam.time_from_imu_init() > 0)
+                batch.append((lap, i, int(res.state), T, int(res.num_tracked_points), ms, imu_ok))
                 if len(batch) >= 30:
                     conn.send(batch)
                     batch = []
     conn.send(batch)
-    imu_init = bool(job.inertial and slam.time_from_imu_init() > 0)
     conn.send(("shutdown", None))
     time.sleep(1.0)  # let local mapping and loop closing finish the last keyframes
     slam.shutdown()
@@ -236,7 +245,7 @@ def _child(job: SlamJob, conn) -> None:
     # and merges, in the frame of the largest map (ORB-SLAM3 may die here when
     # that map has no keyframes: the per-frame results are already sent)
     conn.send(("saving", None))
-    info = {"imu_initialized": imu_init}
+    info: dict = {}
     try:
         slam.save_trajectory_euroc(str(Path(job.workdir) / job.trajectory))
     except RuntimeError as e:  # pyorbslam3 turns some C++ exceptions into this
@@ -252,7 +261,8 @@ def run_laps(job: SlamJob, labels: tuple[str, ...], progress: ProgressFn = no_pr
     n = len(job.t_frames)
 
     def blank() -> PassResult:
-        return PassResult(np.zeros(n, np.int64), np.full((n, 4, 4), np.nan), np.zeros(n, np.int64), np.full(n, np.nan))
+        return PassResult(np.zeros(n, np.int64), np.full((n, 4, 4), np.nan), np.zeros(n, np.int64), np.full(n, np.nan),
+                          imu_init=np.zeros(n, bool) if job.inertial else None)
 
     laps: list[PassResult] = [blank()]
     info: dict = {}
@@ -279,9 +289,11 @@ def run_laps(job: SlamJob, labels: tuple[str, ...], progress: ProgressFn = no_pr
             if isinstance(msg, tuple) and msg[0] == "done":
                 info = msg[1]
                 break
-            for lap, i, s, T, pts, ms in msg:
+            for lap, i, s, T, pts, ms, imu_ok in msg:
                 res = laps[lap]
                 res.state[i], res.n_points[i], res.ms[i] = s, pts, ms
+                if res.imu_init is not None:
+                    res.imu_init[i] = imu_ok
                 if T is not None:
                     res.T_wc[i] = T
                 res.done = i + 1
@@ -657,8 +669,7 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
         for p in passes.values():
             if p.error:
                 p.error = p.error.replace(str(log), str(out / "orbslam3.log"))
-        result.passes = {name: {**pass_summary(p), "imu_initialized": info.get("imu_initialized"),
-                                "poses_from": "saved trajectory" if info.get("saved_poses", [0] * len(names))[k] else "tracking"}
+        result.passes = {name: {**pass_summary(p), "poses_from": "saved trajectory" if info.get("saved_poses", [0] * len(names))[k] else "tracking"}
                          for k, (name, p) in enumerate(passes.items())}
         result.tracked_fraction = result.passes[final_name]["tracked_fraction"]
         result.map_resets = result.passes[final_name]["map_resets"]
@@ -666,7 +677,8 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
         meta = {"mode": mode, "map_first": map_first, "pace": pace, "trajectory_from": final_name, "features": features,
                 "vocabulary": voc_info, "imu_time_offset_s": offset if inertial else None,
                 "imu_time_offset_source": offset_source if inertial else None, "mask_polygons": len(cfg.mask_polygons), "mask": mask_source, "masked_fraction": float(mask.mean()),
-                "video": str(video), "fps": fps, "frames": n, "passes": result.passes, "warnings": result.warnings,
+                "video": str(video), "fps": fps, "frames": n, "passes": result.passes,
+                "orbslam3_log": log_events(logs.get("orbslam3.log", "")), "warnings": result.warnings,
                 "world_frame": "ORB-SLAM3's: the first keyframe of each map (gravity-aligned once the IMU is initialised); "
                                "align it to compare (agrumi evaluate does, per task)"}
         crashed = [p for name, p in passes.items() if p.error and (name == final_name or name == "map")]
@@ -694,7 +706,38 @@ def pass_summary(p: PassResult) -> dict:
     return {"frames": n, "frames_reported": p.done, "tracked": int(p.tracked.sum()),
             "tracked_fraction": float(p.tracked.sum() / n) if n else 0.0, "maps": int(maps.max() + 1) if n else 0,
             "map_resets": int(maps.max()) if n else 0, "ms_per_frame_median": float(np.median(ms)) if len(ms) else float("nan"),
-            "ms_per_frame_p90": float(np.percentile(ms, 90)) if len(ms) else float("nan"), "error": p.error}
+            "ms_per_frame_p90": float(np.percentile(ms, 90)) if len(ms) else float("nan"), "error": p.error,
+            **imu_summary(p.imu_init)}
+
+
+def imu_summary(imu_init: np.ndarray | None) -> dict:
+    """How often, and for how much of a lap, the map tracked in had its IMU
+    initialised (None without an IMU). Several initialisations mean ORB-SLAM3
+    initialised the IMU, then reset that map and began again."""
+    if imu_init is None:
+        return {"imu_initializations": None, "imu_initialized_fraction": None}
+    on = np.asarray(imu_init, bool)
+    rises = int(on[0]) + int(np.count_nonzero(on[1:] & ~on[:-1])) if len(on) else 0
+    return {"imu_initializations": rises, "imu_initialized_fraction": float(on.mean()) if len(on) else 0.0}
+
+
+#: ORB-SLAM3's log lines that say why a map ended (its Tracking.cc and
+#: LocalMapping.cc), counted over the whole run (both laps)
+LOG_EVENTS = {
+    # lost before its IMU was initialised (or just after): ORB-SLAM3 resets the map
+    "lost_before_imu_init": "IMU is not or recently initialized. Reseting active map",
+    # IMU initialised, then within 10 s of moving time two keyframe steps added up to
+    # under 2 cm (LocalMapping::Run, before the second inertial BA): the map is reset
+    "not_enough_motion_after_imu_init": "Not enough motion for initializing. Reseting",
+    "bad_imu_reset": "Reset map because local mapper set the bad imu flag",
+    "lost_local_map": "Fail to track local map!",
+    "new_map": "Creation of new map with id",
+}
+
+
+def log_events(text: str) -> dict[str, int]:
+    """How many times each of ``LOG_EVENTS`` appears in ORB-SLAM3's log."""
+    return {k: text.count(v) for k, v in LOG_EVENTS.items()}
 
 
 def write_pass(traj_path: Path, frames_path: Path, t_frames: np.ndarray, p: PassResult) -> None:
@@ -706,4 +749,5 @@ def write_pass(traj_path: Path, frames_path: Path, t_frames: np.ndarray, p: Pass
     if ok.any():
         q[ok] = Rotation.from_matrix(p.T_wc[ok, :3, :3]).as_quat()
     io.write_umi_camera_trajectory(traj_path, t_frames, xyz, q, ~ok, state=np.where(ok, p.state, np.maximum(p.state, 1)))
-    io.write_slam_frames(frames_path, t_frames, p.state, ok, map_indices(p.state), p.n_points, np.nan_to_num(p.ms, nan=-1.0))
+    io.write_slam_frames(frames_path, t_frames, p.state, ok, map_indices(p.state), p.n_points, np.nan_to_num(p.ms, nan=-1.0),
+                         p.imu_init)

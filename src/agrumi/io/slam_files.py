@@ -49,13 +49,19 @@ def write_orbslam_settings(path: str | Path, *, width: int, height: int, fps: fl
 
 
 def write_slam_frames(path: str | Path, t: np.ndarray, state: np.ndarray, tracked: np.ndarray, map_index: np.ndarray,
-                      n_points: np.ndarray, ms: np.ndarray) -> None:
-    rows = np.column_stack([np.arange(len(t)), t, state, tracked.astype(int), map_index, n_points, ms])
-    write_csv(path, SLAM_FRAME_COLUMNS, rows, fmt=["%d", "%.6f", "%d", "%d", "%d", "%d", "%.3f"])
+                      n_points: np.ndarray, ms: np.ndarray, imu_initialized: np.ndarray | None = None) -> None:
+    """``imu_initialized`` (per frame, with an IMU): whether the map had its IMU
+    initialised; the column is 0 throughout without one."""
+    imu = np.zeros(len(t), int) if imu_initialized is None else np.asarray(imu_initialized).astype(int)
+    rows = np.column_stack([np.arange(len(t)), t, state, tracked.astype(int), map_index, n_points, ms, imu])
+    write_csv(path, SLAM_FRAME_COLUMNS + ["imu_initialized"], rows, fmt=["%d", "%.6f", "%d", "%d", "%d", "%d", "%.3f", "%d"])
 
 
 def read_slam_frames(path: str | Path) -> dict[str, np.ndarray]:
+    """The columns of ``SLAM_FRAME_COLUMNS``, and ``imu_initialized`` (zeros in
+    a file written before it was a column)."""
     d = read_csv(path, SLAM_FRAME_COLUMNS)
     if len(d["frame"]) and not np.array_equal(d["frame"], np.arange(len(d["frame"]))):
         raise FormatError(f"{path}: field 'frame' must count 0, 1, 2, ... (one row per frame)")
+    d.setdefault("imu_initialized", np.zeros(len(d["frame"])))
     return d
