@@ -81,13 +81,14 @@ def run_agrumi(*args, env: dict | None = None, kill_when=None, timeout: float = 
     return p.returncode
 
 
-def copy_session(src: Path, outputs: Path, dst: Path, drop: tuple[str, ...] = ()) -> Path:
+def copy_session(src: Path, outputs: Path | None, dst: Path, drop: tuple[str, ...] = ()) -> Path:
     """A session at ``dst``: ``src``'s inputs linked, ``outputs`` (an output/
-    folder, e.g. conftest's pristine one) copied but for the stages in ``drop``."""
+    folder, e.g. conftest's pristine one; None: none) copied but for the stages in ``drop``."""
     from agrumi.stages import STAGES
 
     dst.mkdir()
-    shutil.copytree(outputs, dst / "output", ignore=shutil.ignore_patterns("clips", "umi", ".*", "report.html", "run.log"))
+    if outputs is not None:
+        shutil.copytree(outputs, dst / "output", ignore=shutil.ignore_patterns("clips", "umi", ".*", "report.html", "run.log"))
     for p in src.iterdir():
         if p.name == "output":
             continue

@@ -23,11 +23,14 @@ SHARED_DATA = REPO.parent / "shared" / "data"
 
 
 def pytest_collection_modifyitems(session, config, items):
-    """Order the files for xdist's workers: first one that makes both shared
-    sessions (the demo and the dropout session), then the files that need
-    neither, which the other worker runs meanwhile instead of waiting on the
-    lock, then the rest. Within a file the order is unchanged."""
-    shared = ("demo_result", "dropout_session")
+    """Order the files for xdist's workers: first the one that needs the most
+    shared sessions (it makes them), then the files that need none, which
+    the other worker runs meanwhile instead of waiting on a lock, then the
+    rest. Files marked ``compiled`` call numba's fusion kernels,
+    which the demo compiles in the background (an empty cache: 30 CPU s):
+    they go with the rest, or both workers would compile the same kernels at
+    once. Within a file the order is unchanged."""
+    shared = ("demo_result", "dropout_session", "occluded_session")
     files: dict[str, list] = {}
     for it in items:
         files.setdefault(it.nodeid.split("::")[0], []).append(it)
@@ -35,8 +38,8 @@ def pytest_collection_modifyitems(session, config, items):
     def needs(f):
         return {n for it in files[f] for n in shared if n in it.fixturenames}
 
-    first = [f for f in files if needs(f) == set(shared)][:1]
-    free = [f for f in files if not needs(f)]
+    first = sorted(files, key=lambda f: -len(needs(f)))[:1]
+    free = [f for f in files if not needs(f) and not any(it.get_closest_marker("compiled") for it in files[f])]
     items[:] = [it for f in first + free + [f for f in files if f not in first and f not in free] for it in files[f]]
 
 
@@ -115,12 +118,36 @@ def quick_session(demo_result) -> Path:
 
 @pytest.fixture(scope="session")
 def dropout_session(tmp_path_factory) -> Path:
-    """Quick preset, seed 2, finger markers unreadable in 20 % of frames,
-    rendered by the library on every core (test_segment segments it,
-    test_cli renders it again on one core and compares the bytes)."""
+    """Quick preset, seed 2, finger markers unreadable in 20 % of frames, three
+    external cameras: test_segment segments it, test_rig calibrates its
+    three-camera rig, test_slam trains a vocabulary on it. (The dropout
+    touches only the on-board video: the external ones are those of seed 2
+    with three cameras and none.) Read-only too."""
+
     def make(root):
         from agrumi.sim.session import simulate
 
-        return simulate(root / "dropout", "quick", seed=2, finger_dropout=0.2).path
+        return simulate(root / "dropout", "quick", seed=2, finger_dropout=0.2, n_external=3).path
 
-    return _once(tmp_path_factory, "seg", make)
+    yield from _read_only(_once(tmp_path_factory, "seg", make))
+
+
+@pytest.fixture(scope="session")
+def occluded_session(tmp_path_factory) -> Path:
+    """Quick preset, seed 3, a leaf swaying in front of the storage marker,
+    rendered by the library on every core: test_segment segments it,
+    test_cli renders it again on one core and compares the bytes. Read-only."""
+
+    def make(root):
+        from agrumi.sim.session import simulate
+
+        return simulate(root / "occluded", "quick", seed=3, storage_occluded=True).path
+
+    yield from _read_only(_once(tmp_path_factory, "occluded", make))
+
+
+def _read_only(path: Path):
+    """Yield the session, then fail if a test wrote outputs into it."""
+    yield path
+    left = sorted(str(p.relative_to(path)) for p in (path / "output").rglob("*")) if (path / "output").exists() else []
+    assert not left, f"a test wrote into the shared {path} ({', '.join(left[:5])}): run stages on a copy"

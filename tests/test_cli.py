@@ -20,18 +20,18 @@ def digest(root) -> dict[str, str]:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def test_same_seed_same_session_and_quiet_prints_nothing(tmp_path, dropout_session, quick_session):
+def test_same_seed_same_session_and_quiet_prints_nothing(tmp_path, occluded_session, quick_session):
     """`agrumi simulate --quiet` on one core prints nothing and writes exactly
     what the library wrote for the same arguments on every core; another seed
     gives another session."""
     a = tmp_path / "a"
     one_core = lambda: os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # noqa: E731
-    res = subprocess.run([sys.executable, "-m", "agrumi", "simulate", str(a), "--preset", "quick", "--seed", "2",
-                          "--finger-dropout", "0.2", "--quiet"], capture_output=True, text=True, preexec_fn=one_core)
+    res = subprocess.run([sys.executable, "-m", "agrumi", "simulate", str(a), "--preset", "quick", "--seed", "3",
+                          "--storage-occluded", "--quiet"], capture_output=True, text=True, preexec_fn=one_core)
     assert res.returncode == 0, res.stderr
     assert res.stdout == "" and res.stderr == ""
     da = digest(a)
-    db = {k: v for k, v in digest(dropout_session).items() if not k.startswith("output/")}
+    db = digest(occluded_session)
     assert "onboard/video.mp4" in da and "external/cam1.mp4" in da and "session.yaml" in da
     assert da == db
     ta = read_tum(a / "groundtruth/trajectory.tum")[1]

@@ -4,6 +4,7 @@ what it achieves on exact data."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from agrumi.fusion import ImuSamples, NoiseModel, PoseMeasurements, fuse
@@ -15,6 +16,10 @@ from agrumi.fusion_rl import (
     rot_of,
     rpy_of,
 )
+
+
+#: numba's fusion kernels: after the demo fixture has compiled them (tests/conftest.py)
+pytestmark = pytest.mark.compiled
 
 
 def test_jacobian_is_the_derivative_of_the_transfer_function():

@@ -55,21 +55,19 @@ def test_pupil_apriltags_reproduces_the_reference_corners(shared_data):
 
 
 @pytest.fixture(scope="module")
-def rig_run(quick_session, pristine_output, tmp_path_factory):
-    """calibrate-rig, then calibrate-rig --refine and localize, on a copy of the
-    quick session (its ``session``: the shared one is read-only)."""
+def rig_run(demo_result, quick_session, pristine_output, tmp_path_factory):
+    """calibrate-rig on a copy of the quick session (the shared one is
+    read-only), and the demo's own calibrate-rig --refine and localize, whose
+    outputs are the shared session's (its ``session``)."""
     from builders import copy_session
 
-    from agrumi.localize import run_localize
     from agrumi.rig import run_calibrate_rig
 
-    s = copy_session(quick_session, pristine_output, tmp_path_factory.mktemp("rig") / "s")
-    plain = run_calibrate_rig(s)
+    plain = run_calibrate_rig(copy_session(quick_session, pristine_output, tmp_path_factory.mktemp("rig") / "s"))
     nm = dict(plain.rig)
-    refined = run_calibrate_rig(s, refine=True)
-    loc = run_localize(s, detections=refined.body_detections)
-    truth = {n: T for n, (T, _) in read_rig_json(s / "groundtruth/rig.json").items()}
-    return {"nm": nm, "plain": plain, "refined": refined, "loc": loc, "truth": truth, "session": s}
+    refined, loc = demo_result.stage_results["calibrate-rig"], demo_result.stage_results["localize"]
+    truth = {n: T for n, (T, _) in read_rig_json(quick_session / "groundtruth/rig.json").items()}
+    return {"nm": nm, "plain": plain, "refined": refined, "loc": loc, "truth": truth, "session": quick_session}
 
 
 def test_rig_matches_the_ground_truth(rig_run):
@@ -341,19 +339,17 @@ def test_covariance_is_consistent_and_depth_is_the_weak_axis(quick_session):
 
 
 # -- three cameras ------------------------------------------------------------------------
-def test_three_camera_rig(tmp_path_factory):
+def test_three_camera_rig(dropout_session, tmp_path):
     """The same estimate with a third camera: every camera lands within 1 cm and
-    0.5 deg (Nelder-Mead over 12 parameters), and localize uses all three."""
-    import subprocess
-    import sys
+    0.5 deg (Nelder-Mead over 12 parameters), and localize uses all three.
+    (The three-camera session is conftest's dropout one, which test_cli also
+    renders through the CLI on one core.)"""
+    from builders import copy_session
 
     from agrumi.localize import run_localize
     from agrumi.rig import run_calibrate_rig
 
-    # through the CLI, in its own process, as a user would make it
-    root = tmp_path_factory.mktemp("three") / "s"
-    subprocess.run([sys.executable, "-m", "agrumi", "simulate", str(root), "--preset", "quick", "--seed", "2", "--cameras", "3", "--quiet"],
-                   check=True)
+    root = copy_session(dropout_session, None, tmp_path / "s")
     r = run_calibrate_rig(root)
     truth = {n: T for n, (T, _) in read_rig_json(root / "groundtruth/rig.json").items()}
     errs = rig_errors(r.rig, truth)

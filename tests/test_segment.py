@@ -13,13 +13,6 @@ from builders import copy_session
 from agrumi.errors import InputError
 from agrumi.io import read_csv, read_json, read_tag_detection_pkl, read_tum
 from agrumi.segment import run_segment, umi_gripper_width
-from agrumi.sim.session import simulate
-
-
-@pytest.fixture(scope="module")
-def occluded_session(tmp_path_factory):
-    """Quick preset, seed 3, a leaf swaying in front of the storage marker."""
-    return simulate(tmp_path_factory.mktemp("seg") / "occluded", "quick", seed=3, storage_occluded=True).path
 
 
 def check_against_truth(root, result, max_frames=2):
@@ -57,8 +50,9 @@ def test_segments_match_ground_truth(quick_session, pristine_output, tmp_path):
     assert (quick_session / "output/segments.png").stat().st_size > 10_000
 
 
-def test_segments_with_20_percent_finger_dropouts(dropout_session):
+def test_segments_with_20_percent_finger_dropouts(dropout_session, tmp_path):
     """The same accuracy when finger markers are missing in 20 % of frames."""
+    dropout_session = copy_session(dropout_session, None, tmp_path / "s")  # the shared one is read-only
     r = run_segment(dropout_session)
     assert 0.7 < r.detection_rates["left_finger"] < 0.9
     width_err, dist_err = check_against_truth(dropout_session, r)
@@ -81,8 +75,9 @@ def storage_in_view(root) -> np.ndarray:
     return np.array(out)
 
 
-def test_segments_with_the_storage_marker_partly_occluded(occluded_session):
+def test_segments_with_the_storage_marker_partly_occluded(occluded_session, tmp_path):
     """The same accuracy when a leaf hides the storage marker part of the time."""
+    occluded_session = copy_session(occluded_session, None, tmp_path / "s")  # the shared one is read-only
     r = run_segment(occluded_session)
     seen = read_csv(occluded_session / "output/signals.csv", ["storage"])["storage"] > 0
     in_view = storage_in_view(occluded_session)

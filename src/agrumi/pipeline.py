@@ -35,6 +35,8 @@ class DemoResult:
     timings: list[tuple[str, float, float]] = field(default_factory=list)
     #: with slam: {mode: slam.SlamResult}, or {mode: the one-line error} when ORB-SLAM3 died
     slam: dict = field(default_factory=dict)
+    #: {stage: what its run_* returned}, for the stages that ran
+    stage_results: dict = field(default_factory=dict)
 
 
 def _cpu_s() -> float:
@@ -116,6 +118,7 @@ def run_demo(
         if "evaluate" in results:
             with timed("evaluate with ORB-SLAM3", timings):
                 results["evaluate"], _, _ = run_if_needed("evaluate", out, force=True, progress=progress)
+    result.stage_results = results
     result.segments = results["segment"]
     result.evaluation = results.get("evaluate")
     found = result.segments.tasks
