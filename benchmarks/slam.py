@@ -143,16 +143,18 @@ def table(results: list[dict], modes: list[str]) -> str:
     # why maps ended, from ORB-SLAM3's log over both laps (slam.LOG_EVENTS); IMU
     # initialisations counted per frame over both laps, the IMU fraction of the kept lap
     lines.append("| session | mode | frames tracked | maps | IMU initialisations | kept lap's frames on an IMU-initialised map | "
-                 "resets: lost before IMU init | resets: too little motion after IMU init | resets: bad IMU | "
+                 "resets: lost before the second inertial BA | resets: too little motion after IMU init | resets: bad IMU | "
+                 "inertial BA 1 / 2 reached | "
                  "ms per frame (median) | slam wall (s) | crashed |")
-    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         for mode in modes:
             row = r["slam"].get(mode)
             if row:
                 lg, inertial = row["log"], row["imu_fraction"] is not None
-                imu = (f"{row['imu_inits']} | {row['imu_fraction']:.0%} | {lg.get('lost_before_imu_init', '-')} | "
-                       f"{lg.get('not_enough_motion_after_imu_init', '-')} | {lg.get('bad_imu_reset', '-')}") if inertial else "- | - | - | - | -"
+                imu = (f"{row['imu_inits']} | {row['imu_fraction']:.0%} | {lg.get('lost_before_inertial_ba2', '-')} | "
+                       f"{lg.get('not_enough_motion_after_imu_init', '-')} | {lg.get('bad_imu_reset', '-')} | "
+                       f"{lg.get('inertial_ba1', '-')} / {lg.get('inertial_ba2', '-')}") if inertial else "- | - | - | - | - | -"
                 lines.append(f"| {_label(r)} | {mode} | {row['tracked_fraction']:.0%} | {row['maps']} | {imu} | "
                              f"{row['ms_per_frame']:.0f} | {row['seconds']:.0f} | {'yes' if row['error'] else 'no'} |")
     return "\n".join(lines)

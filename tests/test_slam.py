@@ -62,8 +62,9 @@ def test_imu_initialisations_are_counted_per_frame_and_resets_by_their_reason():
     log = ("Fail to track local map!\nIMU is not or recently initialized. Reseting active map...\n"
            "SYSTEM-> Reseting active map in monocular case\nNot enough motion for initializing. Reseting...\n"
            "TRACK: Reset map because local mapper set the bad imu flag \nNot enough motion for initializing. Reseting...\n")
-    assert log_events(log) == {"lost_before_imu_init": 1, "not_enough_motion_after_imu_init": 2, "bad_imu_reset": 1,
-                               "lost_local_map": 1, "new_map": 0}
+    assert log_events(log + "start VIBA 1\n") == {"lost_before_inertial_ba2": 1, "not_enough_motion_after_imu_init": 2,
+                                                  "bad_imu_reset": 1, "inertial_ba1": 1, "inertial_ba2": 0,
+                                                  "lost_local_map": 1, "new_map": 0}
 
 
 def test_slam_frames_carry_the_imu_flag_and_older_files_read(tmp_path):

@@ -41,9 +41,10 @@ from .errors import AgrumiError, InputError
 from .progress import ProgressFn, no_progress
 
 #: Why mono-inertial keeps resetting its maps (docs/benchmarks.md, "ORB-SLAM3
-#: in the loop"): two of ORB-SLAM3's own rules for a map whose IMU is new.
-#: Before the IMU is initialised a frame needs 50 inliers (Tracking::TrackLocalMap;
-#: mono 30) and a loss resets the map: the quick sessions' maps mostly end so
+#: in the loop"): ORB-SLAM3's own rules for a map whose IMU is new. Until its
+#: second inertial BA (LOG_EVENTS) a loss resets the map, and before the IMU
+#: is initialised a frame needs 50 inliers (Tracking::TrackLocalMap;
+#: mono 30): the quick sessions' maps mostly end so
 #: (hand runs on quick seed 10, one lap: 28 resets, each after "Fail to track
 #: local map!"; 3.8 % of the monocular run's frames tracked under 50 points; at
 #: 2500 features 14 resets). Once it is initialised, and for the first 10 s of
@@ -722,14 +723,20 @@ def imu_summary(imu_init: np.ndarray | None) -> dict:
 
 
 #: ORB-SLAM3's log lines that say why a map ended (its Tracking.cc and
-#: LocalMapping.cc), counted over the whole run (both laps)
+#: LocalMapping.cc), and how far its inertial initialisation went, counted
+#: over the whole run (both laps). A mono-inertial map is fragile until its
+#: second visual-inertial BA, which LocalMapping runs once 15 s of keyframes
+#: with the camera moving over 5 cm have passed since the IMU's initialisation
+#: (the first BA at 5 s)
 LOG_EVENTS = {
-    # lost before its IMU was initialised (or just after): ORB-SLAM3 resets the map
-    "lost_before_imu_init": "IMU is not or recently initialized. Reseting active map",
-    # IMU initialised, then within 10 s of moving time two keyframe steps added up to
-    # under 2 cm (LocalMapping::Run, before the second inertial BA): the map is reset
+    # tracking lost while the IMU was not initialised, or before that second BA: the map is reset
+    "lost_before_inertial_ba2": "IMU is not or recently initialized. Reseting active map",
+    # IMU initialised, then, before that second BA and within 10 s, two keyframe
+    # steps added up to under 2 cm (LocalMapping::Run): the map is reset
     "not_enough_motion_after_imu_init": "Not enough motion for initializing. Reseting",
     "bad_imu_reset": "Reset map because local mapper set the bad imu flag",
+    "inertial_ba1": "start VIBA 1",
+    "inertial_ba2": "start VIBA 2",
     "lost_local_map": "Fail to track local map!",
     "new_map": "Creation of new map with id",
 }
