@@ -1,0 +1,76 @@
+"""How long the README's test command takes: this checkout against an older one, in the same run.
+
+Each version's ``pytest`` runs in its own checkout (its ``pyproject.toml``'s
+options, its ``tests/``, its ``src/`` first on PYTHONPATH, so the subprocesses
+the tests start import it too), one after the other, as a user runs it: the
+wall time from start to exit, the CPU time of pytest and everything it started
+(getrusage of the children), and pytest's own summary line. Each run's numba
+functions compile into an empty cache, as in CI's fresh clone. ``--serial`` adds
+this checkout in one process (``pytest -n 0``), which separates what the
+workers give from what the tests' own changes give.
+
+    python benchmarks/tests.py [--baseline /path/to/old/checkout] [--serial]
+
+It prints a Markdown table (docs/benchmarks.md, "The test suite").
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def run_suite(checkout: Path, extra: list[str]) -> tuple[float, float, str]:
+    """(wall s, CPU s, pytest's last line) of ``pytest`` in ``checkout``."""
+    with tempfile.TemporaryDirectory(prefix="agrumi-numba-") as cache:
+        env = dict(os.environ, PYTHONPATH=str(checkout / "src"), NUMBA_CACHE_DIR=cache)
+        c0, w0 = _children_cpu(), time.perf_counter()
+        p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *extra], cwd=checkout, env=env,
+                           capture_output=True, text=True)
+    wall, cpu = time.perf_counter() - w0, _children_cpu() - c0
+    lines = [ln for ln in p.stdout.strip().splitlines() if re.search(r"\d+ (passed|failed)", ln)]
+    return wall, cpu, (lines[-1].strip("= ") if lines else f"pytest exited {p.returncode}: {p.stderr.strip()[-200:]}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--baseline", type=Path, help="a checkout of an older agrumi, timed first")
+    ap.add_argument("--serial", action="store_true", help="also this checkout in one process (pytest -n 0)")
+    a = ap.parse_args()
+    runs = []
+    if a.baseline:
+        runs.append(("baseline", a.baseline.resolve(), []))
+    runs.append(("this checkout", REPO, []))
+    if a.serial:
+        runs.append(("this checkout, one process (-n 0)", REPO, ["-n", "0"]))
+    rows = []
+    for name, checkout, extra in runs:
+        print(f"running {name} ({checkout}) ...", file=sys.stderr, flush=True)
+        wall, cpu, summary = run_suite(checkout, extra)
+        rows.append((name, wall, cpu, summary))
+        print(f"  {wall:.0f} s wall, {cpu:.0f} s CPU: {summary}", file=sys.stderr, flush=True)
+    load = os.getloadavg()[0]
+    print(f"\n{os.cpu_count()} cores, load average {load:.1f} at the end\n")
+    print("| version | wall (s) | wall (min) | CPU (s) | wall / this checkout's | pytest |")
+    print("|---|---|---|---|---|---|")
+    ref = next(r[1] for r in rows if r[0] == "this checkout")
+    for name, wall, cpu, summary in rows:
+        print(f"| {name} | {wall:.0f} | {wall / 60:.1f} | {cpu:.0f} | {wall / ref:.2f} | {summary} |")
+
+
+if __name__ == "__main__":
+    main()
