@@ -253,6 +253,7 @@ def test_monocular_orbslam3_tracks_most_of_the_quick_session(slam_session, vocab
 
     r = run_slam(slam_session, mode="mono", vocabulary=vocabulary_file, pace=1.0)
     assert list(r.passes) == ["map", "localize"]
+    assert not any("died" in w or "could not save" in w for w in r.warnings), r.warnings  # it ended on its own
     assert all(p["frames_reported"] == p["frames"] and p["error"] is None for p in r.passes.values())
     # measured on this session: the second lap 99.7 % (the first 95 %); the
     # margin is for a loaded machine (ORB-SLAM3's mapping runs in threads beside it)

@@ -267,6 +267,7 @@ def run_laps(job: SlamJob, labels: tuple[str, ...], progress: ProgressFn = no_pr
 
     laps: list[PassResult] = [blank()]
     info: dict = {}
+    done = False  # the child said "done": it ended on its own (info may be empty)
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(job, child), daemon=True, name="agrumi-orbslam3")
@@ -288,7 +289,7 @@ def run_laps(job: SlamJob, labels: tuple[str, ...], progress: ProgressFn = no_pr
                 stage = msg[0]
                 continue
             if isinstance(msg, tuple) and msg[0] == "done":
-                info = msg[1]
+                info, done = msg[1], True
                 break
             for lap, i, s, T, pts, ms, imu_ok in msg:
                 res = laps[lap]
@@ -306,7 +307,7 @@ def run_laps(job: SlamJob, labels: tuple[str, ...], progress: ProgressFn = no_pr
             proc.kill()
             proc.join()
         parent.close()
-    if not info:
+    if not done:
         code = proc.exitcode
         how = f"signal {-code} ({signal.Signals(-code).name})" if code is not None and code < 0 else f"exit code {code}"
         where = {"shutdown": "while shutting down", "saving": "while saving its trajectory",
