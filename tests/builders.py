@@ -81,6 +81,13 @@ def run_agrumi(*args, env: dict | None = None, kill_when=None, timeout: float = 
     return p.returncode
 
 
+def tree_digest(root: Path) -> dict[str, str]:
+    """{path under root: sha256} of every file under ``root``."""
+    import hashlib
+
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
 def copy_session(src: Path, outputs: Path | None, dst: Path, drop: tuple[str, ...] = ()) -> Path:
     """A session at ``dst``: ``src``'s inputs linked, ``outputs`` (an output/
     folder, e.g. conftest's pristine one; None: none) copied but for the stages in ``drop``."""

@@ -22,6 +22,15 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 
 
+# Hand measurements behind the sharing (2026-12-24, 2 cores): the renders'
+# CPU by /usr/bin/time: quick seed 2 with dropout 37 s (2 cameras) and 42 s
+# (3), seed 3 occluded 39 s; the suite's renders went from about 155 to 120
+# CPU s. test_fusion_rl alone with an empty numba cache: 29 s, nearly all
+# compiling the kernels the demo compiles. pytest with a warm numba cache:
+# 6:20 in one process before; 4:34 with the workers, 5:02 and 5:30 once the
+# ORB-SLAM3 mono-inertial test (about 25 s) was added.
+
+
 def pytest_collection_modifyitems(session, config, items):
     """Order the files for xdist's workers: first the one that needs the most
     shared sessions (it makes them), then the files that need none, which
@@ -93,15 +102,11 @@ def demo_result(tmp_path_factory):
     r = _once(tmp_path_factory, "sessions", make)
     yield r
     # the guard: every test left the shared session's outputs as the demo wrote them
-    now, then = _tree_digest(r.session / "output"), _tree_digest(r.session.parent / "pristine-output")
+    from builders import tree_digest
+
+    now, then = tree_digest(r.session / "output"), tree_digest(r.session.parent / "pristine-output")
     changed = sorted(k for k in now.keys() | then.keys() if now.get(k) != then.get(k))
     assert not changed, f"a test changed {r.session / 'output'} ({', '.join(changed[:5])}): run stages on a copy (builders.copy_session)"
-
-
-def _tree_digest(root: Path) -> dict[str, str]:
-    import hashlib
-
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 @pytest.fixture(scope="session")

@@ -3,21 +3,17 @@ the same seed gives the same session, byte for byte."""
 
 from __future__ import annotations
 
-import hashlib
 import os
 import subprocess
 import sys
 
+from builders import tree_digest as digest
 from typer.testing import CliRunner
 
 from agrumi.cli import app
 from agrumi.io import read_tum
 
 runner = CliRunner()
-
-
-def digest(root) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def test_same_seed_same_session_and_quiet_prints_nothing(tmp_path, occluded_session, quick_session):

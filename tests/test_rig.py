@@ -58,7 +58,7 @@ def test_pupil_apriltags_reproduces_the_reference_corners(shared_data):
 def rig_run(demo_result, quick_session, pristine_output, tmp_path_factory):
     """calibrate-rig on a copy of the quick session (the shared one is
     read-only), and the demo's own calibrate-rig --refine and localize, whose
-    outputs are the shared session's (its ``session``)."""
+    outputs are the shared session's."""
     from builders import copy_session
 
     from agrumi.rig import run_calibrate_rig
@@ -67,7 +67,7 @@ def rig_run(demo_result, quick_session, pristine_output, tmp_path_factory):
     nm = dict(plain.rig)
     refined, loc = demo_result.stage_results["calibrate-rig"], demo_result.stage_results["localize"]
     truth = {n: T for n, (T, _) in read_rig_json(quick_session / "groundtruth/rig.json").items()}
-    return {"nm": nm, "plain": plain, "refined": refined, "loc": loc, "truth": truth, "session": quick_session}
+    return {"nm": nm, "plain": plain, "refined": refined, "loc": loc, "truth": truth}
 
 
 def test_rig_matches_the_ground_truth(rig_run):
@@ -89,7 +89,7 @@ def test_rig_matches_the_ground_truth(rig_run):
 def test_rig_json_holds_poses_and_residuals(rig_run, quick_session):
     from agrumi.io import read_json
 
-    data = read_json(rig_run["session"] / "output/rig.json")
+    data = read_json(quick_session / "output/rig.json")
     for name in ("cam0", "cam1"):
         c = data["cameras"][name]
         assert np.asarray(c["T_world_cam"]).shape == (4, 4) and c["clock_offset"] is None
@@ -138,7 +138,7 @@ def test_rig_json_holds_the_covariances_and_old_files_read(rig_run, quick_sessio
     from agrumi.io import read_json, read_rig_covariances
     from agrumi.rig import covariance_stds
 
-    path = rig_run["session"] / "output/rig.json"
+    path = quick_session / "output/rig.json"
     covs = read_rig_covariances(path)
     r = rig_run["refined"]
     assert set(covs) == {"cam0", "cam1"}
@@ -165,7 +165,7 @@ def test_heldout_selection_keeps_the_lower_score_and_records_it(rig_run, quick_s
     from agrumi.rig import HELDOUT_TOLERANCE, METHOD_BA, METHOD_NM
 
     r = rig_run["refined"]
-    data = read_json(rig_run["session"] / "output/rig.json")
+    data = read_json(quick_session / "output/rig.json")
     sel = data["selection"]
     nm, ba = sel["heldout_px_rms"][METHOD_NM], sel["heldout_px_rms"][METHOD_BA]
     assert 0.05 < ba < 1.0 and 0.05 < nm < 1.0, sel
@@ -249,7 +249,7 @@ def _localized(quick_session):
 def test_marker_poses_csv_covers_every_frame(rig_run, quick_session):
     from agrumi.video import VideoReader
 
-    poses, _ = _localized(rig_run["session"])
+    poses, _ = _localized(quick_session)
     s = load_session(quick_session)
     for cam, d in poses.items():
         with VideoReader(s.path(s.config.external_cameras[cam].video)) as r:
@@ -264,7 +264,7 @@ def test_localize_accuracy_with_two_or_more_markers(rig_run, quick_session):
     (measured 2.6 mm) and about half a degree (measured 0.59 deg; the issue's
     0.5 deg is met on the paper preset, docs/benchmarks.md); one marker alone
     is several times worse, the reason to carry several."""
-    _, loc = _localized(rig_run["session"])
+    _, loc = _localized(quick_session)
     ep = np.concatenate([v["ep"][v["n"] >= 2] for v in loc.values()])
     er = np.concatenate([v["er"][v["n"] >= 2] for v in loc.values()])
     one = np.concatenate([v["ep"][v["n"] == 1] for v in loc.values()])
@@ -341,9 +341,8 @@ def test_covariance_is_consistent_and_depth_is_the_weak_axis(quick_session):
 # -- three cameras ------------------------------------------------------------------------
 def test_three_camera_rig(dropout_session, tmp_path):
     """The same estimate with a third camera: every camera lands within 1 cm and
-    0.5 deg (Nelder-Mead over 12 parameters), and localize uses all three.
-    (The three-camera session is conftest's dropout one, which test_cli also
-    renders through the CLI on one core.)"""
+    0.5 deg (Nelder-Mead over 12 parameters), and localize uses all three
+    (on conftest's dropout session, which has three cameras)."""
     from builders import copy_session
 
     from agrumi.localize import run_localize

@@ -24,19 +24,25 @@ class DemoResult:
     simulation: SimulationResult
     tasks: list[dict]
     stages: list[str] = field(default_factory=list)
-    segments: object | None = None  # segment.SegmentResult
     segment_errors: str = ""
     rig_errors: str = ""
     localize_errors: str = ""
     #: {method: (position RMSE m, max m, rotation RMSE deg, max deg)}
     track_errors: dict = field(default_factory=dict)
-    evaluation: object | None = None  # evaluate.EvaluationResult: per task
     #: [(step, wall s, CPU s)] in the order run; CPU includes finished worker processes
     timings: list[tuple[str, float, float]] = field(default_factory=list)
     #: with slam: {mode: slam.SlamResult}, or {mode: the one-line error} when ORB-SLAM3 died
     slam: dict = field(default_factory=dict)
     #: {stage: what its run_* returned}, for the stages that ran
     stage_results: dict = field(default_factory=dict)
+
+    @property
+    def segments(self):  # segment.SegmentResult, or None
+        return self.stage_results.get("segment")
+
+    @property
+    def evaluation(self):  # evaluate.EvaluationResult (per task), or None
+        return self.stage_results.get("evaluate")
 
 
 def _cpu_s() -> float:
@@ -119,8 +125,6 @@ def run_demo(
             with timed("evaluate with ORB-SLAM3", timings):
                 results["evaluate"], _, _ = run_if_needed("evaluate", out, force=True, progress=progress)
     result.stage_results = results
-    result.segments = results["segment"]
-    result.evaluation = results.get("evaluate")
     found = result.segments.tasks
     if len(found) == len(tasks):
         d_start = max(abs(f.start_frame - t["start_frame"]) for f, t in zip(found, tasks))
