@@ -154,3 +154,24 @@ def test_fuse_bad_inputs(user_files, tmp_path):
     r = CliRunner().invoke(app, ["fuse", "--imu", str(d / "imu.csv"), "--poses", str(d / "poses.csv"), "-o", str(tmp_path / "o.tum"),
                                  "--gyro-noise", "-1", "--quiet"])
     assert r.exit_code == 1 and "'--gyro-noise': -1 is not above 0" in r.output
+
+
+def test_kernels_compile_at_agrumis_level_for_the_call_only_and_a_users_numba_opt_wins(monkeypatch):
+    """compiled.light_optimisation sets numba's optimisation level for the
+    extent of the first call only (benchmarks/compile.py measures what it
+    saves, and that the results are the same to the bit)."""
+    from numba.core import config
+
+    from agrumi.compiled import KERNEL_OPT_LEVEL, light_optimisation
+
+    monkeypatch.delenv("NUMBA_OPT", raising=False)
+    before = config.OPT
+    with light_optimisation():
+        assert int(config.OPT) == KERNEL_OPT_LEVEL != int(before)
+    assert config.OPT is before
+    with pytest.raises(RuntimeError), light_optimisation():
+        raise RuntimeError  # restored on an error too
+    assert config.OPT is before
+    monkeypatch.setenv("NUMBA_OPT", "2")
+    with light_optimisation():
+        assert config.OPT is before

@@ -2,19 +2,35 @@
 
 numba compiles on first call and caches the machine code on disk
 (``cache=True``), so a fresh install pays the compile once, in the first
-``track`` (about 30 s on 2 cores) and the first ``evaluate`` (the ``rl``
-method, about 10 s). ``agrumi demo`` and ``agrumi run`` start ``warm_up`` in a
-background process at their start instead: the compile then runs on whichever
-core the stages before ``track`` leave idle (the rig's bundle adjustment, the
-clock search are single-threaded), and ``track`` waits for it. With a warm
+``track`` and the first ``evaluate`` (the ``rl`` method): about 27 s of one
+core in all (docs/benchmarks.md, "The compile, once per install").
+``agrumi demo`` and ``agrumi run`` start ``warm_up`` in a background process
+at their start instead: the compile then runs on whichever core the stages
+before ``track`` leave idle (the rig's bundle adjustment, the clock search
+are single-threaded), and ``track`` waits for it. With a warm
 cache the background process only loads the cache and ends within seconds.
+
+The kernels are compiled at LLVM's optimisation level 1 instead of numba's
+default 3 (``light_optimisation``): the same machine code speed on these kernels
+(scalar loops over small matrices, no fastmath, so no reordering of the
+arithmetic) and the same results to the bit, for a quarter less compile time
+(docs/benchmarks.md, "The compile, once per install").
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
+import os
 
 import numpy as np
+
+#: LLVM's optimisation level for agrumi's kernels. The -O3 pipeline's extra
+#: passes (vectorisers, more unrolling) found nothing to gain in these loops
+#: over 3x3 to 18x18 matrices: benchmarks/fusion_speed.py --cold at 1 and 3
+#: gives the same speed, and the compile 30 % shorter at 1 (at 0 the code
+#: runs 4-7x slower)
+KERNEL_OPT_LEVEL = 1
 
 
 def _tiny_problem():
@@ -35,6 +51,32 @@ def _tiny_problem():
     meas = PoseMeasurements(t, p, R, cov, np.zeros(len(t), np.int64))
     noise = NoiseModel(1e-3, 1e-2, 1e-5, 1e-4)
     return ImuSamples(t_imu, gyro, accel), meas, np.linspace(0.2, 1.8, 50), np.eye(4), noise
+
+
+@contextlib.contextmanager
+def light_optimisation():
+    """Compile the numba kernels first called inside at ``KERNEL_OPT_LEVEL``.
+
+    numba reads its optimisation level (``numba.core.config.OPT``) each time
+    it optimises a function, so setting it for the extent of the first call
+    (numba compiles on the first call, callees included) touches nothing else.
+    A user's own ``NUMBA_OPT`` is left as it is. The cache keeps the machine
+    code whatever level made it; a later call only loads it."""
+    try:
+        from numba.core import config
+        level = type(config.OPT)(KERNEL_OPT_LEVEL)
+    except (ImportError, AttributeError, TypeError):  # a numba without the setting: its default
+        yield
+        return
+    if "NUMBA_OPT" in os.environ:
+        yield
+        return
+    before = config.OPT
+    config.OPT = level
+    try:
+        yield
+    finally:
+        config.OPT = before
 
 
 def warm_up() -> None:

@@ -510,10 +510,10 @@ def fuse(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_cam
          options: FusionOptions = FusionOptions()) -> FusedTrajectory:
     """Filter (and with ``options.smooth``, smooth) the IMU with the pose
     measurements; the camera pose at ``t_query`` (session clock)."""
-    from .compiled import wait_for_warm_up
+    from .compiled import light_optimisation, wait_for_warm_up
 
     wait_for_warm_up()  # a background compile of these kernels, if one runs, is not done twice
-    with _small_pages():
+    with _small_pages(), light_optimisation():
         return _fuse(imu, meas, t_query, T_imu_cam, noise, options)
 
 

@@ -263,7 +263,7 @@ def fuse_rl(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_
     """robot_localization's EKF over the poses and the IMU; the camera pose at
     ``t_query``. The filter starts at the first pose (before it, the IMU alone
     cannot place the gripper), as it does when the pose topic comes first."""
-    from .compiled import wait_for_warm_up
+    from .compiled import light_optimisation, wait_for_warm_up
 
     wait_for_warm_up()  # a background compile of the kernels, if one runs, is not done twice
     check_overlap(imu, meas)
@@ -284,10 +284,12 @@ def fuse_rl(imu: ImuSamples, meas: PoseMeasurements, t_query: np.ndarray, T_imu_
     o = options
     xs, Ps, since = np.zeros((K, N_RL)), np.zeros((K, N_RL, N_RL)), np.full(K, np.inf)
     c = np.ascontiguousarray
-    accepted, rejected = _rl_run(times[order], kind[order], index[order], c(zp), c(Rp), c(imu.gyro, float),
-                                 c(imu.accel, float), Rg, Ra, np.diag(o.process_noise_diag).astype(float),
-                                 float(o.initial_covariance), float(o.pose_rejection_sigmas), float(o.twist_rejection_sigmas),
-                                 float(o.accel_rejection_sigmas), float(o.gravity_m_s2), bool(o.omega_cross_v), xs, Ps, since)
+    with light_optimisation():
+        accepted, rejected = _rl_run(times[order], kind[order], index[order], c(zp), c(Rp), c(imu.gyro, float),
+                                     c(imu.accel, float), Rg, Ra, np.diag(o.process_noise_diag).astype(float),
+                                     float(o.initial_covariance), float(o.pose_rejection_sigmas),
+                                     float(o.twist_rejection_sigmas), float(o.accel_rejection_sigmas),
+                                     float(o.gravity_m_s2), bool(o.omega_cross_v), xs, Ps, since)
     # back to the world frame and the camera
     R_wl = R_lw.T
     R_wi = R_wl @ rot_of(xs[:, RPY])
