@@ -16,7 +16,7 @@ runs ``agrumi slam`` in each mode and ``agrumi evaluate``, and prints per task:
     python benchmarks/slam.py [--presets quick paper] [--seeds 0] [--modes mono mono-inertial]
                               [--vocabulary-seed 99] [--pace F] [--keep DIR] [--json out.json]
                               [--wind M_S] [--repeating-foliage] [--no-map-first]
-                              [--sessions SESSION ...]
+                              [--onboard-size WxH] [--sessions SESSION ...]
 
 ``--sessions`` takes sessions that are already simulated and through
 ``agrumi track`` (e.g. those ``benchmarks/sweep.py --keep`` leaves) instead of
@@ -61,14 +61,16 @@ def _deg(s: dict | None) -> str:
 
 def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary: Path, pace: float,
                 sim_kwargs: dict, map_first: bool = True, existing: Path | None = None) -> dict:
-    path = existing or root / f"{preset}-seed{seed}"
+    size = sim_kwargs.get("onboard_size")
+    path = existing or root / (f"{preset}-seed{seed}" + (f"-{size[0]}x{size[1]}" if size else ""))
     t0 = time.perf_counter()
     if existing is not None:
         run_evaluate(path)  # agrumi's methods, on the session as it is
     else:
         run_demo(path, preset=preset, seed=seed, scene=sim_kwargs)
     pipeline_s = time.perf_counter() - t0
-    out = {"preset": preset, "seed": seed, "pipeline_s": pipeline_s, "methods": {}, "slam": {}, "existing": existing is not None,
+    out = {"preset": preset, "seed": seed, "onboard_size": f"{size[0]}x{size[1]}" if size else None,
+           "pipeline_s": pipeline_s, "methods": {}, "slam": {}, "existing": existing is not None,
            "slow": slow_fraction(path)}
     ev = json.loads((path / "output" / "evaluation.json").read_text())
     out["tasks"] = ev["tasks"]
@@ -116,7 +118,8 @@ def slow_fraction(session: Path, window_s: float = 0.5, step_m: float = 0.02) ->
 
 
 def _label(r: dict) -> str:
-    return r["preset"] if r.get("existing") else f"{r['preset']} seed {r['seed']}"
+    size = f" at {r['onboard_size']}" if r.get("onboard_size") else ""
+    return r["preset"] if r.get("existing") else f"{r['preset']} seed {r['seed']}{size}"
 
 
 def table(results: list[dict], modes: list[str]) -> str:
@@ -173,8 +176,14 @@ def main() -> None:
     ap.add_argument("--repeating-foliage", action="store_true")
     ap.add_argument("--no-map-first", action="store_true", help="one ORB-SLAM3 pass instead of UMI's map, then localise")
     ap.add_argument("--sessions", nargs="+", type=Path, default=None)
+    ap.add_argument("--onboard-size", default=None, help="WIDTHxHEIGHT of the on-board video (default: the preset's); "
+                    "the vocabulary's session keeps the quick preset's")
     a = ap.parse_args()
     sim_kwargs = {}
+    if a.onboard_size:
+        from agrumi.sim.presets import parse_size
+
+        sim_kwargs["onboard_size"] = parse_size(a.onboard_size)
     if a.wind:
         sim_kwargs["wind"] = a.wind
     if a.repeating_foliage:
@@ -186,7 +195,8 @@ def main() -> None:
         root.mkdir(parents=True, exist_ok=True)
         voc_session = root / f"vocabulary-quick-seed{a.vocabulary_seed}"
         if not (voc_session / "session.yaml").is_file():
-            simulate(voc_session, "quick", seed=a.vocabulary_seed, overwrite=True, **sim_kwargs)
+            simulate(voc_session, "quick", seed=a.vocabulary_seed, overwrite=True,
+                     **{k: v for k, v in sim_kwargs.items() if k != "onboard_size"})
         t0 = time.perf_counter()
         voc = root / "vocabulary.txt"
         train_session_vocabulary([voc_session], voc)

@@ -41,6 +41,8 @@ def test_bad_input_is_one_line_and_exit_1(tmp_path):
     for args, words in [
         (["simulate", str(tmp_path / "x"), "--preset", "bogus"], "unknown preset 'bogus'"),
         (["simulate", str(tmp_path / "x"), "--cameras", "9"], "Invalid value for '--cameras'"),
+        (["simulate", str(tmp_path / "x"), "--onboard-size", "960 by 720"], "--onboard-size must be WIDTHxHEIGHT in pixels"),
+        (["simulate", str(tmp_path / "x"), "--onboard-size", "961x720"], "both even, the height 240 to 1520"),
     ]:
         p = subprocess.run([sys.executable, "-m", "agrumi", *args], capture_output=True, text=True)
         assert p.returncode == 1

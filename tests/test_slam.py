@@ -218,6 +218,8 @@ def test_a_crash_in_orbslam3_is_one_line_and_keeps_the_frames(slam_session, voca
     assert np.all(frames["ms"][40:] < 0) and np.all(frames["ms"][:40] > 0)
     meta = json.loads((slam_session / "output" / "slam-mono" / "slam.json").read_text())
     assert "SIGSEGV" in meta["passes"]["track"]["error"] and meta["passes"]["track"]["frames_reported"] == 40
+    # the quick preset's 480x360 is below UMI's size for ORB-SLAM3: said, with the sizes
+    assert any("480x360, smaller than the 960x720" in w for w in meta["warnings"]), meta["warnings"]
 
 
 @needs_orbslam3
@@ -239,42 +241,78 @@ def test_a_crash_in_the_second_lap_keeps_the_first(slam_session, vocabulary_file
     assert frames["tracked"].mean() == pytest.approx(meta["passes"]["map"]["tracked_fraction"])
 
 
+@pytest.fixture(scope="module")
+def umi_size_session(tmp_path_factory):
+    """The tests' quick session (conftest.QUICK_SEED) with its on-board videos
+    at 960x720, the size UMI runs ORB-SLAM3 at, through ``segment`` (the tasks,
+    the fingers' mask). At the quick preset's 480x360 monocular ORB-SLAM3's map
+    is wrong from its start on some sessions (quick seed 0: 405 and 474 mm per
+    task after Sim(3)), at 960x720 it is not (docs/benchmarks.md). No track:
+    ``evaluate`` compares ORB-SLAM3 alone, as for a session with no external
+    cameras."""
+    from conftest import QUICK_SEED
+
+    from agrumi.sim.session import simulate
+    from agrumi.stages import run_stage
+
+    root = tmp_path_factory.mktemp("slam-umi-size") / f"quick-seed{QUICK_SEED}-960x720"
+    simulate(root, "quick", seed=QUICK_SEED, onboard_size=(960, 720))
+    from agrumi.video import VideoReader
+
+    for clip in ("video.mp4", "gripper_calibration.mp4"):
+        with VideoReader(root / "onboard" / clip) as r:
+            assert (r.width, r.height) == (960, 720)
+    run_stage("segment", root)
+    return root
+
+
 @needs_orbslam3
-def test_monocular_orbslam3_tracks_most_of_the_quick_session(slam_session, vocabulary_file):
-    """The default, a map first (two laps over the video in one ORB-SLAM3).
-    ORB-SLAM3 is multi-threaded and not deterministic: margins. Most frames of
-    the kept lap tracked, one row per frame on the session clock, and
-    evaluate's per-task figures from those rows. Its accuracy is NOT asserted
-    here: on the quick sessions ORB-SLAM3's monocular translation fails in
-    some runs (docs/benchmarks.md, "ORB-SLAM3 in the loop"). Fed at the
-    video's rate (pace 1) to keep the suite short."""
-    from agrumi.evaluate import run_evaluate
+def test_monocular_orbslam3_tracks_the_later_tasks_to_a_few_millimetres(umi_size_session, vocabulary_file):
+    """The default, a map first (two laps over the video in one ORB-SLAM3), at
+    UMI's size. ORB-SLAM3 is multi-threaded and not deterministic: margins.
+    One row per frame on the session clock, most frames of the kept lap
+    tracked, and every task after the first within a few centimetres of the
+    truth once aligned with a scale (monocular: no scale of its own).
+
+    The first task is where the map begins, and monocular ORB-SLAM3 gets that
+    part wrong on some sessions at any size (quick seed 1 at 960x720: 69-73 mm
+    and 24 deg in three runs of three, docs/benchmarks.md), so its accuracy is
+    reported, not asserted. Measured on this session at 960x720, pace 1 (hand
+    runs, alone and with a core taken by a render): 99.9 % tracked, the first
+    task 3.1-4.1 mm, the second 0.8-1.8 mm; over the later tasks of seeds 0,
+    1 and 10, 0.8-3.1 mm in 8 runs of 9 (17.7 mm in the one that lost the
+    first task)."""
+    from agrumi.evaluate import markdown_table, run_evaluate
     from agrumi.slam import run_slam
 
-    r = run_slam(slam_session, mode="mono", vocabulary=vocabulary_file, pace=1.0)
+    r = run_slam(umi_size_session, mode="mono", vocabulary=vocabulary_file, pace=1.0)
     assert list(r.passes) == ["map", "localize"]
-    assert not any("died" in w or "could not save" in w for w in r.warnings), r.warnings  # it ended on its own
+    assert not any("died" in w or "could not save" in w or "smaller than" in w for w in r.warnings), r.warnings
     assert all(p["frames_reported"] == p["frames"] and p["error"] is None for p in r.passes.values())
-    # measured on this session: the second lap 99.7 % (the first 95 %); the
-    # margin is for a loaded machine (ORB-SLAM3's mapping runs in threads beside it)
-    assert r.tracked_fraction >= 0.4, r.passes
+    assert r.tracked_fraction >= 0.5, r.passes
     assert r.passes["localize"]["poses_from"] == "saved trajectory"
-    meta = json.loads((slam_session / "output" / "slam-mono" / "slam.json").read_text())
+    out = umi_size_session / "output" / "slam-mono"
+    meta = json.loads((out / "slam.json").read_text())
     assert meta["trajectory_from"] == "localize" and meta["map_first"] is True
-    t, xyz, q = io.read_tum(slam_session / "groundtruth" / "trajectory.tum")
-    d = io.read_umi_camera_trajectory(slam_session / "output" / "slam-mono" / "camera_trajectory.csv")
+    t, xyz, q = io.read_tum(umi_size_session / "groundtruth" / "trajectory.tum")
+    d = io.read_umi_camera_trajectory(out / "camera_trajectory.csv")
     assert np.allclose(d["timestamp"], t, atol=1e-6)  # one row per frame, on the session clock
-    e = run_evaluate(slam_session)
+    e = run_evaluate(umi_size_session)  # ORB-SLAM3 alone: the session has no track
+    assert list(e.methods) == ["orbslam3-mono"]
     m = e.methods["orbslam3-mono"]
-    assert m["alignment"] == "sim3"
-    frames = io.read_slam_frames(slam_session / "output" / "slam-mono" / "slam_frames.csv")
+    assert m["alignment"] == "sim3" and len(m["tasks"]) == len(e.tasks) >= 2
+    frames = io.read_slam_frames(out / "slam_frames.csv")
     for task, st in zip(e.tasks, m["tasks"]):
         inside = (frames["t"] >= task["start_time"]) & (frames["t"] <= task["end_time"])
         assert st["tracked_fraction"] == pytest.approx(frames["tracked"][inside].mean())
-        assert "task_aligned_sim3" in st and "task_aligned_se3" in st
-    from agrumi.evaluate import markdown_table
-
-    table = markdown_table(e).split("frames tracked")[1]  # the per-task ORB-SLAM3 table, after agrumi's
+        assert "task_aligned_se3" in st and "task_aligned_sim3" in st
+        if task["index"] == e.tasks[0]["index"]:
+            continue  # the map's start: reported, not asserted (above)
+        sim3 = st["task_aligned_sim3"]
+        assert st["tracked_fraction"] >= 0.8, (task["index"], st["tracked_fraction"])
+        # the failure this catches is a wrong map: 474-512 mm on quick seed 0 at 480x360
+        assert sim3["translation_m"]["rmse"] < 0.03 and sim3["rotation_deg"]["rmse"] < 2.0, (task["index"], sim3)
+    table = markdown_table(e).split("frames tracked")[1]  # the per-task ORB-SLAM3 table
     for task, st in zip(e.tasks, m["tasks"]):
         assert f"| orbslam3-mono | {task['index']} | {st['tracked_fraction']:.0%} |" in table
 

@@ -221,14 +221,17 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
     raw = Trajectory(raw.t + gt_offset, raw.p, raw.R)
     progress("evaluate", 0, 3)
     candidates: dict[str, tuple[Trajectory, str, float]] = {}
+    # agrumi slam's own runs count as a trajectory: a session with no external
+    # cameras can still compare ORB-SLAM3 with the motion capture
+    own_slam = agrumi_slam_runs(session) if orbslam is None else []
     if (session.output / "marker_poses.csv").is_file():
         for name, tr in session_estimates(session).items():
             candidates[name] = (tr, "none", 0.0)
     elif (session.output / "trajectory.tum").is_file():
         candidates["trajectory.tum"] = (read(session.output / "trajectory.tum"), "none", 0.0)
-    elif orbslam is None and not estimates:
+    elif orbslam is None and not estimates and not own_slam:
         raise InputError(f"{session.output}: no trajectory (run 'agrumi localize' and 'agrumi track' first, "
-                         "or give --orbslam / --estimate)")
+                         "or 'agrumi slam', or give --orbslam / --estimate)")
     slam_runs: dict[str, dict] = {}  # ORB-SLAM3 candidates: their frames (tracked or not) for the per-task figures
     if orbslam is not None:
         o = read(orbslam, "umi")
@@ -236,7 +239,7 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
         candidates["orbslam3"] = (o, alignment, off)
         slam_runs["orbslam3"] = {"frames": io.read_umi_camera_trajectory(orbslam), "offset": off}
     else:
-        for name, traj, frames, mode in agrumi_slam_runs(session):
+        for name, traj, frames, mode in own_slam:
             # a monocular map has no scale: only a similarity can align it
             candidates[name] = (traj, "sim3" if mode == "mono" else ("se3" if alignment == "none" else alignment), 0.0)
             slam_runs[name] = {"frames": frames, "offset": 0.0, "mode": mode}

@@ -62,6 +62,11 @@ MODES = ("mono-inertial", "mono")
 #: over the 140 frames after the map's start on quick seed 10, 48.7 after, where
 #: it was within 2-4 mm
 DEFAULT_PACE = 3.0
+#: the size UMI runs ORB-SLAM3 at (its ``*_720.yaml`` settings). Below it the
+#: monocular map can be wrong throughout: hand runs on quick seed 0, per task
+#: Sim(3) 405 and 474 mm at 480x360, 305 mm (the first untracked) at 640x480,
+#: 3.2 and 1.8 mm at 960x720 (benchmarks/slam.py --onboard-size: docs/benchmarks.md)
+UMI_SLAM_SIZE = (960, 720)
 DEFAULT_FEATURES = 1250
 #: seconds of session clock between the mapping lap's last frame and the second
 #: lap's first: ORB-SLAM3 needs increasing timestamps, and with an IMU it
@@ -641,6 +646,11 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
     mask, mask_source = slam_mask(session, width, height)
     if "not masked" in mask_source:
         result.warnings.append(f"{mask_source}: ORB-SLAM3 may track them and read the camera as still")
+    if height < UMI_SLAM_SIZE[1]:
+        result.warnings.append(f"{video}: {width}x{height}, smaller than the {UMI_SLAM_SIZE[0]}x{UMI_SLAM_SIZE[1]} UMI runs "
+                               "ORB-SLAM3 at: monocular maps this small came out wrong on simulated sessions whose "
+                               "later tasks track to a few millimetres at that size (docs/benchmarks.md); read its "
+                               "figures with care")
     noise = cfg.imu.noise
     T_imu_cam = cfg.imu.T_imu_cam.as_matrix()
     with tempfile.TemporaryDirectory(prefix="agrumi-slam-") as work:

@@ -6,6 +6,10 @@ from dataclasses import dataclass, replace
 
 #: external cameras the simulator knows how to place (scene.MAX_EXTERNAL)
 MAX_EXTERNAL = 4
+#: the on-board heights --onboard-size accepts: below 240 the finger markers
+#: are a few pixels; above 1520 (the GoPro's 2.7K 4:3) the renderer is slow
+#: for nothing a real recording would have
+MIN_ONBOARD_HEIGHT, MAX_ONBOARD_HEIGHT = 240, 1520
 
 
 @dataclass(frozen=True)
@@ -58,6 +62,7 @@ def get_preset(
     storage_occluded: bool | None = None,
     wind: float | None = None,
     repeating_foliage: bool | None = None,
+    onboard_size: tuple[int, int] | None = None,
 ) -> Preset:
     from ..errors import InputError
 
@@ -86,4 +91,22 @@ def get_preset(
         p = replace(p, wind=float(wind))
     if repeating_foliage is not None:
         p = replace(p, repeating_foliage=repeating_foliage)
+    if onboard_size is not None:
+        w, h = onboard_size
+        # H.264 in 4:2:0 needs even sides; the lens is scaled by the height and
+        # cropped or padded sideways (camera.FisheyeCamera.scaled), as UMI does
+        if not (MIN_ONBOARD_HEIGHT <= h <= MAX_ONBOARD_HEIGHT and h <= w <= 2 * h and w % 2 == 0 and h % 2 == 0):
+            raise InputError(f"--onboard-size must be WIDTHxHEIGHT, both even, the height {MIN_ONBOARD_HEIGHT} to "
+                             f"{MAX_ONBOARD_HEIGHT} and the width 1 to 2 times it (960x720 is UMI's SLAM size), got {w}x{h}")
+        p = replace(p, onboard_size=(int(w), int(h)))
     return p
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'960x720' -> (960, 720); anything else is an InputError naming what was expected."""
+    from ..errors import InputError
+
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(q.strip().isdigit() for q in parts):
+        raise InputError(f"--onboard-size must be WIDTHxHEIGHT in pixels, e.g. 960x720, got '{text}'")
+    return int(parts[0]), int(parts[1])

@@ -36,7 +36,7 @@ from .motion import (
     generate_motion,
 )
 from .onboard import OnboardRenderer
-from .presets import Preset, get_preset
+from .presets import PRESETS, Preset, get_preset
 from .wind import gripper_points, wind_leaves
 
 _RENDERERS: dict = {}  # what the workers render from
@@ -161,6 +161,7 @@ def simulate(
     storage_occluded: bool | None = None,
     wind: float | None = None,
     repeating_foliage: bool | None = None,
+    onboard_size: tuple[int, int] | None = None,
     overwrite: bool = False,
     workers: int | None = None,
     progress: ProgressFn = no_progress,
@@ -171,11 +172,15 @@ def simulate(
     ``wind`` (m/s, 0 to 15) hangs a layer of leaves in front of the wall that
     sway in it (wind.py); ``repeating_foliage`` repeats one 0.5 m tile over the
     wall. Neither touches the ground truth, and neither changes anything else
-    the seed draws (layout, apples, motion, light, clocks)."""
+    the seed draws (layout, apples, motion, light, clocks). ``onboard_size``
+    (width, height) renders the on-board videos at another size than the
+    preset's, the same lens scaled: the quick preset's 480x360 is too small
+    for ORB-SLAM3, which UMI runs at 960x720 (docs/benchmarks.md)."""
     if isinstance(preset, Preset):
         p = preset
     else:
-        p = get_preset(preset, n_tasks, n_external, finger_dropout, storage_occluded, wind, repeating_foliage)
+        p = get_preset(preset, n_tasks, n_external, finger_dropout, storage_occluded, wind, repeating_foliage,
+                       onboard_size)
     out = Path(out_dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
         raise InputError(f"{out}: already exists and is not empty (pass --overwrite to replace it)")
@@ -254,13 +259,16 @@ def external_frame_count(duration_s: float, clock_offset_s: float, tail_s: float
 def made_with(p: Preset, seed: int, scene: sc.Scene | None = None) -> str:
     """How a session was made, for its session.yaml's first line: the preset
     and seed, and the scene options when they are on (``--wind``,
-    ``--repeating-foliage``; nothing more when off, as before them)."""
+    ``--repeating-foliage``, ``--onboard-size`` other than the preset's;
+    nothing more when off, as before them)."""
     made = f"preset {p.name}, seed {seed}"
     if p.wind > 0:
         leaves = getattr(scene, "leaves", None)
         made += f", wind {p.wind:g} m/s" + (f" ({leaves.n_leaves} leaves swaying in front of the trees)" if leaves is not None else "")
     if p.repeating_foliage:
         made += f", repeating foliage (a {sc.FOLIAGE_TILE_M:g} m tile)"
+    if p.name in PRESETS and p.onboard_size != PRESETS[p.name].onboard_size:
+        made += f", on board {p.onboard_size[0]}x{p.onboard_size[1]}"
     return made
 
 
