@@ -25,11 +25,12 @@ import os
 
 import numpy as np
 
-#: LLVM's optimisation level for agrumi's kernels. The -O3 pipeline's extra
+#: LLVM's optimisation level for agrumi's fusion kernels. Level 3's extra
 #: passes (vectorisers, more unrolling) found nothing to gain in these loops
-#: over 3x3 to 18x18 matrices: benchmarks/fusion_speed.py --cold at 1 and 3
-#: gives the same speed, and the compile 30 % shorter at 1 (at 0 the code
-#: runs 4-7x slower)
+#: over 3x3 to 18x18 matrices: benchmarks/compile.py gives the same speed at 1
+#: and 0.74x the compile (at 0 the code runs 4-7x slower). The vocabulary's
+#: kernels keep numba's level: at 1 their k-medians ran 1.8-1.9x slower for
+#: 0.5 s less compile (hand runs, 200k descriptors)
 KERNEL_OPT_LEVEL = 1
 
 
