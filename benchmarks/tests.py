@@ -43,6 +43,10 @@ def run_suite(checkout: Path, extra: list[str]) -> tuple[float, float, str]:
                            capture_output=True, text=True)
     wall, cpu = time.perf_counter() - w0, _children_cpu() - c0
     lines = [ln for ln in p.stdout.strip().splitlines() if re.search(r"\d+ (passed|failed)", ln)]
+    # a failure is named, never only counted (pytest's -ra summary lines)
+    for ln in p.stdout.splitlines():
+        if ln.startswith(("FAILED ", "ERROR ")):
+            print(f"  {checkout.name}: {ln[:300]}", file=sys.stderr, flush=True)
     return wall, cpu, (lines[-1].strip("= ") if lines else f"pytest exited {p.returncode}: {p.stderr.strip()[-200:]}")
 
 
