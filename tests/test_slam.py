@@ -246,8 +246,9 @@ def umi_size_session(tmp_path_factory):
     """The tests' quick session (conftest.QUICK_SEED) with its on-board videos
     at 960x720, the size UMI runs ORB-SLAM3 at, through ``segment`` (the tasks,
     the fingers' mask). At the quick preset's 480x360 monocular ORB-SLAM3's map
-    is wrong from its start on some sessions (quick seed 0: 405 and 474 mm per
-    task after Sim(3)), at 960x720 it is not (docs/benchmarks.md). No track:
+    is wrong throughout on some sessions (quick seed 0: 405 and 474 mm per
+    task after Sim(3)); at 960x720 the tasks after the first are within a few
+    millimetres (docs/benchmarks.md). No track:
     ``evaluate`` compares ORB-SLAM3 alone, as for a session with no external
     cameras."""
     from conftest import QUICK_SEED

@@ -64,8 +64,13 @@ MODES = ("mono-inertial", "mono")
 DEFAULT_PACE = 3.0
 #: the size UMI runs ORB-SLAM3 at (its ``*_720.yaml`` settings). Below it the
 #: monocular map can be wrong throughout: hand runs on quick seed 0, per task
-#: Sim(3) 405 and 474 mm at 480x360, 305 mm (the first untracked) at 640x480,
-#: 3.2 and 1.8 mm at 960x720 (benchmarks/slam.py --onboard-size: docs/benchmarks.md)
+#: Sim(3) 405 and 474 mm at 480x360, the first untracked and the second 305
+#: mm at 640x480, 3.2 and 1.8 mm at 960x720 (benchmarks/slam.py
+#: --onboard-size: docs/benchmarks.md). The first task can stay wrong at
+#: 960x720: hand runs on quick seed 1, its Sim(3) 69.1, 73.1 mm and untracked
+#: (paces 1, 3, 1; the second task 1.0, 0.8, 17.7 mm), and 66.9, 68.1 mm with
+#: a third lap over the video before the kept one (the second 0.6, 0.8 mm):
+#: more laps are not the cure
 UMI_SLAM_SIZE = (960, 720)
 DEFAULT_FEATURES = 1250
 #: seconds of session clock between the mapping lap's last frame and the second
