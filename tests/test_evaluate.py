@@ -309,3 +309,17 @@ def test_interpolated_association(tmp_path):
     assert interp["matched"] == near["matched"] == len(tm)
     with pytest.raises(AgrumiError, match="--sync: 'cubic'"):
         run_ape(tmp_path / "ref.tum", tmp_path / "est.tum", sync="cubic")
+
+
+def test_evaluate_without_any_trajectory_names_every_way_to_one(quick_session, pristine_output, tmp_path):
+    """Segmented but not localized or tracked, and no ORB-SLAM3 run: one line
+    that says what would give a trajectory, agrumi slam included (a session
+    with no external cameras can still compare ORB-SLAM3; tests/test_slam.py)."""
+    from agrumi.errors import InputError
+    from agrumi.evaluate import run_evaluate
+
+    root = copy_session(quick_session, pristine_output, tmp_path / "s", drop=("localize", "track", "evaluate"))
+    assert (root / "output" / "segments.json").is_file() and not (root / "output" / "trajectory.tum").exists()
+    with pytest.raises(InputError, match=r"no trajectory \(run 'agrumi localize' and 'agrumi track' first, or 'agrumi slam'"):
+        run_evaluate(root)
+    assert not (root / "output" / "evaluation.json").exists()
