@@ -70,7 +70,12 @@ DEFAULT_PACE = 3.0
 #: 960x720: hand runs on quick seed 1, its Sim(3) 69.1, 73.1 mm and untracked
 #: (paces 1, 3, 1; the second task 1.0, 0.8, 17.7 mm), and 66.9, 68.1 mm with
 #: a third lap over the video before the kept one (the second 0.6, 0.8 mm):
-#: more laps are not the cure
+#: more laps are not the cure. Why, from that run's trajectory aligned in 1 s
+#: windows: every window fits to 0.3-4.3 mm, but the map's scale is 3.39,
+#: 3.65, 3.15 in the first three seconds (the approach to the first apple)
+#: and 2.91-2.92 from the fourth on. The map's start has another scale than
+#: the rest, which no lap or loop closure put right; one alignment per task
+#: cannot absorb it
 UMI_SLAM_SIZE = (960, 720)
 DEFAULT_FEATURES = 1250
 #: seconds of session clock between the mapping lap's last frame and the second
