@@ -250,7 +250,9 @@ def umi_size_session(tmp_path_factory):
     task after Sim(3)); at 960x720 the tasks after the first are within a few
     millimetres (docs/benchmarks.md). No track:
     ``evaluate`` compares ORB-SLAM3 alone, as for a session with no external
-    cameras."""
+    cameras. Its cost (pytest --durations, one process, by hand): 40 s for
+    this fixture and 64 s for the test, against 34 s for the 480x360 test
+    it replaced."""
     from conftest import QUICK_SEED
 
     from agrumi.sim.session import simulate

@@ -30,7 +30,13 @@ import numpy as np
 #: over 3x3 to 18x18 matrices: benchmarks/compile.py gives the same speed at 1
 #: and 0.74x the compile (at 0 the code runs 4-7x slower). The vocabulary's
 #: kernels keep numba's level: at 1 their k-medians ran 1.8-1.9x slower for
-#: 0.5 s less compile (hand runs, 200k descriptors)
+#: 0.5 s less compile (hand runs, 200k descriptors). Other hand runs: at 0 the
+#: fusion runs 4-7x slower (fusion_speed.py --cold, NUMBA_OPT=0); the
+#: pre-integration rewritten element by element (the same arithmetic) saved
+#: 2.5 s at 3 and nothing measurable at 1, so it was not kept. What is left
+#: of the compile, by numba's per-function timers at 3: about 13 s of numba's
+#: own typing and lowering, and LLVM re-optimising each top-level kernel with
+#: its callees linked in (_eskf_forward 8 s, _rl_run 7 s)
 KERNEL_OPT_LEVEL = 1
 
 
