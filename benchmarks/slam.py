@@ -61,15 +61,15 @@ def _deg(s: dict | None) -> str:
 
 def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary: Path, pace: float,
                 sim_kwargs: dict, map_first: bool = True, existing: Path | None = None) -> dict:
-    size = sim_kwargs.get("onboard_size")
-    path = existing or root / (f"{preset}-seed{seed}" + (f"-{size[0]}x{size[1]}" if size else ""))
+    size = "{}x{}".format(*sim_kwargs["onboard_size"]) if "onboard_size" in sim_kwargs else None
+    path = existing or root / (f"{preset}-seed{seed}" + (f"-{size}" if size else ""))
     t0 = time.perf_counter()
     if existing is not None:
         run_evaluate(path)  # agrumi's methods, on the session as it is
     else:
         run_demo(path, preset=preset, seed=seed, scene=sim_kwargs)
     pipeline_s = time.perf_counter() - t0
-    out = {"preset": preset, "seed": seed, "onboard_size": f"{size[0]}x{size[1]}" if size else None,
+    out = {"preset": preset, "seed": seed, "onboard_size": size,
            "pipeline_s": pipeline_s, "methods": {}, "slam": {}, "existing": existing is not None,
            "slow": slow_fraction(path)}
     ev = json.loads((path / "output" / "evaluation.json").read_text())
