@@ -48,7 +48,7 @@ def pytest_collection_modifyitems(session, config, items):
         return {n for it in files[f] for n in shared if n in it.fixturenames}
 
     first = sorted(files, key=lambda f: -len(needs(f)))[:1]
-    free = [f for f in files if not needs(f) and not any(it.get_closest_marker("compiled") for it in files[f])]
+    free = [f for f in files if f not in first and not needs(f) and not any(it.get_closest_marker("compiled") for it in files[f])]
     items[:] = [it for f in first + free + [f for f in files if f not in first and f not in free] for it in files[f]]
 
 
