@@ -48,6 +48,18 @@ def test_each_lap_is_on_a_later_clock_than_the_one_before():
     assert lap_offset(2, t) == pytest.approx(2 * lap_offset(1, t))
 
 
+def test_a_lap_played_backwards_is_on_an_increasing_clock_that_meets_the_next_lap():
+    from agrumi.slam import LAP_GAP_S, lap_times
+
+    t = 0.25 + np.arange(600) / 60
+    back, fwd = lap_times(0, t, backwards=True), lap_times(1, t)
+    played = back[::-1]  # the last frame first
+    assert np.all(np.diff(played) > 0) and played[0] == pytest.approx(t[0]) and played[-1] == pytest.approx(t[-1])
+    # frame 0 ends the backwards lap and starts the next, LAP_GAP_S later
+    assert fwd[0] - back[0] == pytest.approx(LAP_GAP_S) and np.all(np.diff(fwd) > 0)
+    np.testing.assert_allclose(lap_times(1, t), t + (t[-1] - t[0] + LAP_GAP_S))
+
+
 def test_imu_initialisations_are_counted_per_frame_and_resets_by_their_reason():
     """An IMU initialised, its map reset, and initialised again counts twice (the
     state at the end alone would say once, or never); the log's reset reasons
@@ -108,6 +120,16 @@ def test_saved_trajectory_replaces_the_tracking_poses_and_moves_the_imu_to_the_c
     T_wb = np.tile(np.eye(4), (4, 1, 1))
     T_wb[:, :3, :3], T_wb[:, :3, 3] = R.as_matrix(), p
     np.testing.assert_allclose(res.T_wc[[1, 2, 5, 7]], T_wb @ T_imu_cam, atol=1e-8)
+    # a lap played backwards: its times fall frame by frame, the rows still go to their frames
+    from agrumi.slam import lap_times
+
+    back = PassResult(np.full(n, STATE_OK), np.tile(np.eye(4), (n, 1, 1)), np.zeros(n, int), np.zeros(n))
+    t_back = lap_times(0, t_frames, backwards=True)
+    f.write_text("\n".join(f"{t_back[i] * 1e9:.0f} " + " ".join(f"{v:.9f}" for v in (*pi, *qi))
+                           for i, pi, qi in zip([1, 2, 5, 7], p, R.as_quat())) + "\n")
+    assert use_saved_trajectory(back, f, t_back, None) == 4
+    assert back.tracked.tolist() == [i in (1, 2, 5, 7) for i in range(n)]
+    np.testing.assert_allclose(back.T_wc[[1, 2, 5, 7]], T_wb, atol=1e-8)
 
 
 def test_settings_are_orbslam3s_format(tmp_path):
@@ -270,21 +292,20 @@ def umi_size_session(tmp_path_factory):
 
 
 @needs_orbslam3
-def test_monocular_orbslam3_tracks_the_later_tasks_to_a_few_millimetres(umi_size_session, vocabulary_file):
-    """The default, a map first (two laps over the video in one ORB-SLAM3), at
-    UMI's size. ORB-SLAM3 is multi-threaded and not deterministic: margins.
-    One row per frame on the session clock, most frames of the kept lap
-    tracked, and every task after the first within a few centimetres of the
-    truth once aligned with a scale (monocular: no scale of its own).
+def test_monocular_orbslam3_tracks_every_task_to_a_few_millimetres(umi_size_session, vocabulary_file):
+    """The default, a map first (two laps over the video in one ORB-SLAM3, the
+    mapping lap backwards), at UMI's size. ORB-SLAM3 is multi-threaded and not
+    deterministic: margins. One row per frame on the session clock, most
+    frames of the kept lap tracked, and every task within a few centimetres
+    of the truth once aligned with a scale (monocular: no scale of its own).
 
-    The first task is where the map begins, and monocular ORB-SLAM3 gets that
-    part wrong on some sessions at any size (quick seed 1 at 960x720: 69-73 mm
-    and 24 deg in three runs of three, docs/benchmarks.md), so its accuracy is
-    reported, not asserted. Measured on this session at 960x720, pace 1 (hand
-    runs, alone and with a core taken by a render): 99.9 % tracked, the first
-    task 3.1-4.1 mm, the second 0.8-1.8 mm; over the later tasks of seeds 0,
-    1 and 10, 0.8-3.1 mm in 8 runs of 9 (17.7 mm in the one that lost the
-    first task)."""
+    The first task is where a mapping lap played forwards began its map, and
+    there monocular ORB-SLAM3 got the scale wrong on some sessions (quick
+    seed 1 at 960x720: 67-73 mm in every run, seed 0 48.7 mm; the later tasks
+    within 3 mm): the mapping lap now plays backwards (slam.MAP_BACKWARDS),
+    and those two tasks were 0.8 and 1.1 mm. Measured on this session at
+    960x720, pace 1, forwards (hand runs, alone and with a core taken by a
+    render): 99.9 % tracked, the first task 3.1-4.1 mm, the second 0.8-1.8 mm."""
     from agrumi.evaluate import markdown_table, run_evaluate
     from agrumi.slam import run_slam
 
@@ -296,7 +317,7 @@ def test_monocular_orbslam3_tracks_the_later_tasks_to_a_few_millimetres(umi_size
     assert r.passes["localize"]["poses_from"] == "saved trajectory"
     out = umi_size_session / "output" / "slam-mono"
     meta = json.loads((out / "slam.json").read_text())
-    assert meta["trajectory_from"] == "localize" and meta["map_first"] is True
+    assert meta["trajectory_from"] == "localize" and meta["map_first"] is True and meta["map_lap"] == "backwards"
     t, xyz, q = io.read_tum(umi_size_session / "groundtruth" / "trajectory.tum")
     d = io.read_umi_camera_trajectory(out / "camera_trajectory.csv")
     assert np.allclose(d["timestamp"], t, atol=1e-6)  # one row per frame, on the session clock
@@ -309,8 +330,6 @@ def test_monocular_orbslam3_tracks_the_later_tasks_to_a_few_millimetres(umi_size
         inside = (frames["t"] >= task["start_time"]) & (frames["t"] <= task["end_time"])
         assert st["tracked_fraction"] == pytest.approx(frames["tracked"][inside].mean())
         assert "task_aligned_se3" in st and "task_aligned_sim3" in st
-        if task["index"] == e.tasks[0]["index"]:
-            continue  # the map's start: reported, not asserted (above)
         sim3 = st["task_aligned_sim3"]
         assert st["tracked_fraction"] >= 0.8, (task["index"], st["tracked_fraction"])
         # the failure this catches is a wrong map: 474-512 mm on quick seed 0 at 480x360

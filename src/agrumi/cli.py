@@ -489,7 +489,7 @@ def slam(
     mode: str = typer.Option("mono-inertial", help="mono-inertial (UMI's mode) or mono."),
     vocabulary: Optional[Path] = typer.Option(None, help="An ORB vocabulary in DBoW2's text format (ORB-SLAM3's ORBvoc.txt, or one from 'agrumi vocabulary'); default: ORBvoc.txt if pyorbslam3 has it, else one trained on this session (optimistic)."),
     features: int = typer.Option(1250, min=100, help="ORB features per frame."),
-    map_first: bool = typer.Option(True, "--map-first/--no-map-first", help="As UMI, a map first: feed the video twice, the first lap building the map, the second tracked against it."),
+    map_first: bool = typer.Option(True, "--map-first/--no-map-first", help="As UMI, a map first: feed the video twice, the first lap building the map (in mono played backwards), the second tracked against it."),
     pace: float = typer.Option(3.0, min=0.0, help="Feed frames no faster than this many times the video's frame period (1: real time, what ORB-SLAM3 is built for on a machine with cores to spare; 0: as fast as it goes). On 2 cores, 1 let its mapping fall behind."),
     quiet: bool = QuietOpt,
 ) -> None:

@@ -77,6 +77,18 @@ DEFAULT_PACE = 3.0
 #: the rest, which no lap or loop closure put right; one alignment per task
 #: cannot absorb it
 UMI_SLAM_SIZE = (960, 720)
+#: monocular, the mapping lap plays the video from its last frame to its
+#: first, so the map begins at the session's end and has grown over the whole
+#: session by the time it reaches the first task's frames; the kept lap then
+#: starts where the mapping lap stopped, at frame 0, with no jump to
+#: relocalise across. Played forwards, the map began at the approach to the
+#: first apple and kept that start's other scale (UMI_SLAM_SIZE). Hand runs
+#: at 960x720, pace 3, per task Sim(3): quick seed 1, 0.8 and 0.8 mm (forwards
+#: 67-73 and 1 mm); seed 0, 1.1 and 0.9 mm, all frames tracked (forwards 48.7
+#: mm at 55 % and 3.1 mm); seed 10, 1.4 and 1.5 mm. Not with an IMU: played
+#: backwards, a gyro's bias changes sign and the velocity jumps where the
+#: laps meet, which ORB-SLAM3's preintegration cannot take
+MAP_BACKWARDS = True
 DEFAULT_FEATURES = 1250
 #: seconds of session clock between the mapping lap's last frame and the second
 #: lap's first: ORB-SLAM3 needs increasing timestamps, and with an IMU it
@@ -184,6 +196,11 @@ class SlamJob:
     mask: np.ndarray | None  # (H, W) bool: pixels blanked (the gripper)
     crash_after: int | None = None
     frame_period_s: float = 0.0  # the least time between two frames (0: as fast as it goes)
+    #: the mapping lap plays the video backwards (laps == 2, no IMU): see MAP_BACKWARDS
+    map_backwards: bool = False
+
+    def backwards(self, lap: int) -> bool:
+        return self.map_backwards and self.laps > 1 and lap == 0
 
 
 # -- the child --------------------------------------------------------------------------------
@@ -191,6 +208,14 @@ def lap_offset(lap: int, t_frames: np.ndarray) -> float:
     """Session time added to lap ``lap``'s frame (and IMU) times: ORB-SLAM3 needs them increasing."""
     span = float(t_frames[-1] - t_frames[0]) if len(t_frames) else 0.0
     return lap * (span + LAP_GAP_S)
+
+
+def lap_times(lap: int, t_frames: np.ndarray, backwards: bool = False) -> np.ndarray:
+    """The time ORB-SLAM3 is given with each frame (indexed by frame) in lap
+    ``lap``. Played backwards, the last frame comes first at the lap's start
+    and frame 0 last at its end, so the times still increase as played."""
+    t = t_frames[0] + t_frames[-1] - t_frames if backwards else t_frames
+    return t + lap_offset(lap, t_frames)
 
 
 def _child(job: SlamJob, conn) -> None:
@@ -214,6 +239,7 @@ def _child(job: SlamJob, conn) -> None:
     t_last = time.perf_counter()
     for lap in range(job.laps):
         off = lap_offset(lap, job.t_frames)
+        times = lap_times(lap, job.t_frames, job.backwards(lap))
         if lap:
             conn.send(batch)
             batch = []
@@ -221,8 +247,11 @@ def _child(job: SlamJob, conn) -> None:
             time.sleep(1.0)  # let local mapping finish the first lap's last keyframes
         # decoded and masked again each lap: holding the frames would grow with the session
         with VideoReader(job.video) as r:
-            for i, img in enumerate(r.frames(gray=True, threads=1)):
+            frames = r.frames_reversed(gray=True, threads=1) if job.backwards(lap) else enumerate(r.frames(gray=True, threads=1))
+            for i, img in frames:
                 if i >= n:
+                    if job.backwards(lap):
+                        continue  # frames past the clock's: the lap starts at the last frame it has
                     break
                 if job.crash_after is not None and lap == job.laps - 1 and i >= job.crash_after:
                     conn.send(batch)
@@ -235,7 +264,7 @@ def _child(job: SlamJob, conn) -> None:
                     chunk = job.imu[bounds[i]:bounds[i + 1]].copy()
                     chunk[:, 0] += off
                 t0 = time.perf_counter()
-                res = slam.track_monocular(img, float(job.t_frames[i] + off), imu=chunk)
+                res = slam.track_monocular(img, float(times[i]), imu=chunk)
                 ms = (time.perf_counter() - t0) * 1e3
                 if job.frame_period_s > 0:
                     # ORB-SLAM3 maps in threads beside tracking and expects frames
@@ -313,7 +342,7 @@ def run_laps(job: SlamJob, labels: tuple[str, ...], progress: ProgressFn = no_pr
                     res.imu_init[i] = imu_ok
                 if T is not None:
                     res.T_wc[i] = T
-                res.done = i + 1
+                res.done += 1
             if msg:
                 progress(f"slam: {labels[len(laps) - 1]}", laps[-1].done, n)
     finally:
@@ -326,7 +355,8 @@ def run_laps(job: SlamJob, labels: tuple[str, ...], progress: ProgressFn = no_pr
         code = proc.exitcode
         how = f"signal {-code} ({signal.Signals(-code).name})" if code is not None and code < 0 else f"exit code {code}"
         where = {"shutdown": "while shutting down", "saving": "while saving its trajectory",
-                 "tracking": f"at frame {laps[-1].done} of {n}"}[stage]
+                 "tracking": f"after {laps[-1].done} of {n} frames played from the last" if job.backwards(len(laps) - 1)
+                 else f"at frame {laps[-1].done} of {n}"}[stage]
         msg = f"ORB-SLAM3 died in the {labels[len(laps) - 1]} pass {where}, {how}"
         last = _last_line(Path(job.log))
         if last:
@@ -337,7 +367,7 @@ def run_laps(job: SlamJob, labels: tuple[str, ...], progress: ProgressFn = no_pr
             laps[-1].error = f"{msg}; its log: {job.log}"
     saved = Path(job.workdir) / job.trajectory
     if saved.is_file():
-        info["saved_poses"] = [use_saved_trajectory(res, saved, job.t_frames + lap_offset(k, job.t_frames),
+        info["saved_poses"] = [use_saved_trajectory(res, saved, lap_times(k, job.t_frames, job.backwards(k)),
                                                     job.T_imu_cam if job.inertial else None) for k, res in enumerate(laps)]
     return laps, info
 
@@ -366,11 +396,14 @@ def use_saved_trajectory(res: PassResult, path: Path, t_frames: np.ndarray, T_im
         return 0
     a = np.array(rows)
     t = a[:, 0] * 1e-9
-    i = np.searchsorted(t_frames, t)
-    i = np.clip(i, 0, len(t_frames) - 1)
-    j = np.clip(i - 1, 0, len(t_frames) - 1)
-    i = np.where(np.abs(t_frames[j] - t) < np.abs(t_frames[i] - t), j, i)
-    keep = np.abs(t_frames[i] - t) < 1e-4
+    order = np.argsort(t_frames, kind="stable")  # a lap played backwards has its times decreasing by frame
+    ts = t_frames[order]
+    i = np.searchsorted(ts, t)
+    i = np.clip(i, 0, len(ts) - 1)
+    j = np.clip(i - 1, 0, len(ts) - 1)
+    i = np.where(np.abs(ts[j] - t) < np.abs(ts[i] - t), j, i)
+    keep = np.abs(ts[i] - t) < 1e-4
+    i = order[i]
     T = np.tile(np.eye(4), (int(keep.sum()), 1, 1))
     T[:, :3, :3] = Rotation.from_quat(a[keep, 4:8]).as_matrix()
     T[:, :3, 3] = a[keep, 1:4]
@@ -675,7 +708,7 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
         crash = os.environ.get(CRASH_ENV)
         job = SlamJob(str(video.resolve()), str(settings), str(voc), str(work), str(work / "orbslam3.log"), "trajectory.txt",
                       inertial, t_frames, len(names), imu, T_imu_cam, mask, int(crash) if crash else None,
-                      pace / fps if pace > 0 else 0.0)
+                      pace / fps if pace > 0 else 0.0, map_backwards=MAP_BACKWARDS and map_first and not inertial)
         laps, info = run_laps(job, names, progress)
         passes = dict(zip(names, laps))
         if info.get("save_failed"):
@@ -696,7 +729,8 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
         result.tracked_fraction = result.passes[final_name]["tracked_fraction"]
         result.map_resets = result.passes[final_name]["map_resets"]
         result.ms_per_frame = result.passes[final_name]["ms_per_frame_median"]
-        meta = {"mode": mode, "map_first": map_first, "pace": pace, "trajectory_from": final_name, "features": features,
+        meta = {"mode": mode, "map_first": map_first, "map_lap": ("backwards" if job.map_backwards else "forwards") if map_first else None,
+                "pace": pace, "trajectory_from": final_name, "features": features,
                 "vocabulary": voc_info, "imu_time_offset_s": offset if inertial else None,
                 "imu_time_offset_source": offset_source if inertial else None, "mask_polygons": len(cfg.mask_polygons), "mask": mask_source, "masked_fraction": float(mask.mean()),
                 "video": str(video), "fps": fps, "frames": n, "passes": result.passes,

@@ -116,11 +116,12 @@ class VideoReader:
             yield frame
 
     def _decode(self, gray: bool, threads: int) -> Iterator[tuple[int | None, np.ndarray]]:
-        if threads == 1:
-            self._stream.thread_type = "NONE"
-        else:
-            self._stream.thread_type = "AUTO"
-            self._stream.thread_count = threads
+        if not self._stream.codec_context.is_open:  # set once: FFmpeg fixes it when the decoder opens
+            if threads == 1:
+                self._stream.thread_type = "NONE"
+            else:
+                self._stream.thread_type = "AUTO"
+                self._stream.thread_count = threads
         try:
             for frame in self._container.decode(self._stream):
                 if gray and frame.format.name in ("yuv420p", "yuvj420p", "yuv422p", "yuv444p", "nv12"):
@@ -146,6 +147,28 @@ class VideoReader:
             if end is not None and pts >= end:
                 return
             yield img
+
+    def frames_reversed(self, gray: bool = False, threads: int = 0) -> Iterator[tuple[int, np.ndarray]]:
+        """(frame number, frame) from the last frame to the first. Decoded one
+        keyframe range at a time, last range first, so it holds one range's
+        frames (a GoP), never the whole video. Frame numbers are presentation
+        order, as ``frames()`` counts them."""
+        index = self.index()
+        total = len(index.pts)
+        if len(np.unique(index.pts)) != total:
+            raise FormatError(f"{self.path}: frames share a timestamp; cannot be read backwards")
+        starts = sorted({0, *(int(k) for k in index.keyframes)})
+        for start, stop in reversed(list(zip(starts, starts[1:] + [total]))):
+            # copies: the decoder reuses its buffers
+            if start == 0:
+                self._container.seek(0)  # frame_range seeks only to later keyframes
+            frames = [np.array(f) for f in self.frame_range(start, stop, index, gray, threads)]
+            if len(frames) != stop - start:
+                raise FormatError(f"{self.path}: frames {start}-{stop - 1} decoded to {len(frames)} frames, "
+                                  f"expected {stop - start}")
+            for k in range(len(frames) - 1, -1, -1):
+                yield start + k, frames[k]
+                frames[k] = None  # let each frame go once given
 
     def index(self) -> "FrameIndex":
         """Every frame's pts and which frames are keyframes, from the packets alone
