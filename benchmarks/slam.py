@@ -13,7 +13,7 @@ runs ``agrumi slam`` in each mode and ``agrumi evaluate``, and prints per task:
   aligned on its own (SE(3) and Sim(3)), its rotation RMSE (Sim(3)), and
   per session the median time per frame and the map resets.
 
-    python benchmarks/slam.py [--presets quick paper] [--seeds 0] [--modes mono mono-inertial]
+    python benchmarks/slam.py [--presets quick paper] [--seeds 0] [--modes mono mono-inertial | mono:forwards mono:backwards]
                               [--vocabulary-seed 99] [--pace F] [--keep DIR] [--json out.json]
                               [--wind M_S] [--repeating-foliage] [--no-map-first]
                               [--onboard-size WxH] [--sessions SESSION ...]
@@ -61,6 +61,8 @@ def _deg(s: dict | None) -> str:
 
 def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary: Path, pace: float,
                 sim_kwargs: dict, map_first: bool = True, existing: Path | None = None) -> dict:
+    """``modes`` may name a mapping lap too, as ``mono:forwards`` (run_slam's
+    ``map_backwards``); a plain mode runs agrumi slam's default."""
     size = "{}x{}".format(*sim_kwargs["onboard_size"]) if "onboard_size" in sim_kwargs else None
     path = existing or root / (f"{preset}-seed{seed}" + (f"-{size}" if size else ""))
     t0 = time.perf_counter()
@@ -77,10 +79,12 @@ def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary
     for m in AGRUMI_METHODS:
         if m in ev["methods"]:
             out["methods"][m] = ev["methods"][m]["tasks"]
-    for mode in modes:
+    for key in modes:
+        mode, _, lap = key.partition(":")
         t0 = time.perf_counter()
         try:
             r = run_slam(path, mode=mode, vocabulary=vocabulary, map_first=map_first,
+                         map_backwards={"": None, "forwards": False, "backwards": True}[lap],
                          **({} if pace is None else {"pace": pace}))
             err = None
         except Exception as e:  # a crash is a result here: it is what ORB-SLAM3 did
@@ -98,7 +102,8 @@ def one_session(root: Path, preset: str, seed: int, modes: list[str], vocabulary
             row["tasks"] = e.methods[name]["tasks"] if name in e.methods else None
         except Exception as ex:
             row["tasks"], row["evaluate_error"] = None, str(ex)
-        out["slam"][mode] = row
+        row["map_lap"] = meta.get("map_lap")
+        out["slam"][key] = row
     return out
 
 
@@ -167,7 +172,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--presets", nargs="+", default=["quick", "paper"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
-    ap.add_argument("--modes", nargs="+", default=["mono", "mono-inertial"])
+    ap.add_argument("--modes", nargs="+", default=["mono", "mono-inertial"],
+                    help="mono, mono-inertial, or mono:forwards / mono:backwards for the mapping lap's order "
+                         "(default: agrumi slam's)")
     ap.add_argument("--vocabulary-seed", type=int, default=99)
     ap.add_argument("--pace", type=float, default=None, help="agrumi slam's default (slam.DEFAULT_PACE) unless given")
     ap.add_argument("--keep", type=Path, default=None, help="keep the sessions in this folder")

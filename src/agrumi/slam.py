@@ -645,7 +645,7 @@ def _imu_rows(session: Session, offset: float) -> np.ndarray:
 
 def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: str | Path | None = None,
              features: int = DEFAULT_FEATURES, map_first: bool = True, pace: float = DEFAULT_PACE,
-             progress: ProgressFn = no_progress) -> SlamResult:
+             map_backwards: bool | None = None, progress: ProgressFn = no_progress) -> SlamResult:
     """ORB-SLAM3 over the session's on-board video, into ``output/slam-MODE/``:
     UMI's ``camera_trajectory.csv`` (from the second lap over the video, or
     the only one with ``map_first`` False), ``slam_frames.csv`` (per frame: state,
@@ -653,7 +653,9 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
     tracked fraction, the map resets, the time per frame, and any crash).
     ``pace``: frames are fed no faster than ``pace`` x the video's frame
     period (1: real time, what ORB-SLAM3 is built for on a machine with cores
-    to spare; 0: as fast as it goes; ``DEFAULT_PACE`` says why 3)."""
+    to spare; 0: as fast as it goes; ``DEFAULT_PACE`` says why 3).
+    ``map_backwards``: the mapping lap plays the video backwards; None, the
+    default, is ``MAP_BACKWARDS`` in ``mono`` (it says why) and never with an IMU."""
     from .video import VideoReader
 
     if mode not in MODES:
@@ -676,6 +678,8 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
     cam = session.onboard_camera(width, height)
     t_frames = np.arange(n) / fps
     inertial = mode == "mono-inertial"
+    if map_backwards and inertial:
+        raise InputError("the mapping lap plays backwards only in mono: with an IMU, time reversed is not what it measured")
     result = SlamResult(mode)
     offset, offset_source = imu_offset(session)
     imu = _imu_rows(session, offset) if inertial else None
@@ -708,7 +712,7 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
         crash = os.environ.get(CRASH_ENV)
         job = SlamJob(str(video.resolve()), str(settings), str(voc), str(work), str(work / "orbslam3.log"), "trajectory.txt",
                       inertial, t_frames, len(names), imu, T_imu_cam, mask, int(crash) if crash else None,
-                      pace / fps if pace > 0 else 0.0, map_backwards=MAP_BACKWARDS and map_first and not inertial)
+                      pace / fps if pace > 0 else 0.0, map_backwards=bool(MAP_BACKWARDS if map_backwards is None else map_backwards) and map_first and not inertial)
         laps, info = run_laps(job, names, progress)
         passes = dict(zip(names, laps))
         if info.get("save_failed"):
