@@ -373,3 +373,12 @@ def test_a_bad_vocabulary_is_refused_before_orbslam3_starts(slam_session, tmp_pa
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 1
     assert p.stderr.strip().count("\n") == 0 and "L >= 5" in p.stderr and str(bad) in p.stderr
+
+
+@needs_orbslam3
+def test_a_backwards_mapping_lap_is_refused_with_an_imu(slam_session):
+    from agrumi.errors import InputError
+    from agrumi.slam import run_slam
+
+    with pytest.raises(InputError, match="only in mono"):
+        run_slam(slam_session, mode="mono-inertial", map_backwards=True)
