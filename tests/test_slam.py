@@ -382,3 +382,42 @@ def test_a_backwards_mapping_lap_is_refused_with_an_imu(slam_session):
 
     with pytest.raises(InputError, match="only in mono"):
         run_slam(slam_session, mode="mono-inertial", map_backwards=True)
+
+
+@needs_orbslam3
+def test_demo_with_slam_compares_orbslam3_in_both_modes_per_task(vocabulary_file, tmp_path, monkeypatch):
+    """``agrumi demo --slam`` as a user runs it, on the quick preset: the
+    pipeline, ORB-SLAM3 in both modes, then evaluate again, with ORB-SLAM3 per
+    task beside agrumi's methods in evaluation.json, in the table printed and
+    in the timings. Fed as fast as it goes (``--slam-pace 0``) to keep the
+    test short; its accuracy is the test above's (480x360 is below UMI's size,
+    which the demo warns about). The vocabulary is the module's, given as
+    ORBvoc.txt would be (PYORBSLAM3_VOCAB), so nothing is trained here."""
+    from conftest import QUICK_SEED
+
+    monkeypatch.setenv("PYORBSLAM3_VOCAB", str(vocabulary_file))
+    out = tmp_path / "demo"
+    p = subprocess.run([sys.executable, "-m", "agrumi", "demo", str(out), "--preset", "quick", "--seed", str(QUICK_SEED),
+                        "--slam", "--slam-pace", "0"], capture_output=True, text=True, timeout=1200)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "Traceback" not in p.stderr
+    # the 480x360 warning reaches the user, once per mode, each one line
+    warned = sorted(ln for ln in p.stderr.splitlines() if "480x360, smaller than the 960x720" in ln)
+    assert sorted(ln.split(":")[1] for ln in warned) == [" ORB-SLAM3 mono", " ORB-SLAM3 mono-inertial"], p.stderr
+    assert all(ln.startswith("warning: ") for ln in warned)
+    ev = json.loads((out / "output" / "evaluation.json").read_text())
+    tasks = json.loads((out / "groundtruth" / "events.json").read_text())["tasks"]
+    assert {"smoother", "orbslam3-mono", "orbslam3-mono-inertial"} <= set(ev["methods"])
+    for mode, lap in (("mono", "backwards"), ("mono-inertial", "forwards")):
+        meta = json.loads((out / "output" / f"slam-{mode}" / "slam.json").read_text())
+        assert meta["pace"] == 0 and meta["map_lap"] == lap and meta["vocabulary"]["source"] != "trained", meta["vocabulary"]
+        frames = io.read_slam_frames(out / "output" / f"slam-{mode}" / "slam_frames.csv")
+        st = ev["methods"][f"orbslam3-{mode}"]["tasks"]
+        assert len(st) == len(ev["tasks"]) >= 2
+        for task, s in zip(ev["tasks"], st):
+            inside = (frames["t"] >= task["start_time"]) & (frames["t"] <= task["end_time"])
+            assert s["tracked_fraction"] == pytest.approx(frames["tracked"][inside].mean())
+            assert f"| orbslam3-{mode} | {task['index']} | {s['tracked_fraction']:.0%} |" in p.stdout
+    assert len(ev["tasks"]) == len(tasks)
+    for step in ("slam: vocabulary", "slam mono", "slam mono-inertial", "evaluate with ORB-SLAM3"):
+        assert f"│ {step} " in p.stdout, step

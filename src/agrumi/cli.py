@@ -106,6 +106,13 @@ def _progress(quiet: bool) -> Iterator[ProgressFn]:
         yield update
 
 
+def _warn(text: str, style: str = "yellow") -> None:
+    """One warning, one line on stderr (never wrapped; the text's brackets are not markup)."""
+    from rich.markup import escape
+
+    err.print(f"[{style}]warning:[/] {escape(text)}", highlight=False, soft_wrap=True)
+
+
 def _fail(e: Exception) -> None:
     from rich.markup import escape
 
@@ -194,7 +201,7 @@ def segment(
 
     r = _run(quiet, run_stage, "segment", session, clips=clips, suggest=suggest)
     for w in r.warnings:  # on stderr, --quiet or not
-        err.print(f"[yellow]warning: {w}[/]", highlight=False, soft_wrap=True)
+        _warn(w)
     if quiet:
         return
     _print_tasks(r)
@@ -231,7 +238,7 @@ def calibrate_rig(
     r = _run(quiet, run_stage, "calibrate-rig", session, refine=refine, n_frames=frames)
     # e.g. a rejected bundle adjustment: on stderr, --quiet or not
     for w in r.warnings:
-        err.print(f"[yellow]warning: {w}[/]", highlight=False, soft_wrap=True)
+        _warn(w)
     if quiet:
         return
     from .rig import covariance_stds
@@ -298,10 +305,10 @@ def track(
     r = _run(quiet, run_stage, "track", session, method=method, max_imu_gap_s=max_imu_gap, refine_rig=refine_rig)
     # what cannot be trusted is said on stderr, --quiet or not
     for w in r.offsets.get("warnings", []):
-        err.print(f"[yellow]warning: {w}[/]")
+        _warn(w)
     for v in (r.verdicts or {}).get("tasks", []):
         if v["verdict"] == "bad":
-            err.print(f"[red]warning: task {v['index']} trajectory bad: {'; '.join(v['reasons'])}[/]")
+            _warn(f"task {v['index']} trajectory bad: {'; '.join(v['reasons'])}", "red")
     if quiet:
         return
     o = r.offsets
@@ -498,7 +505,7 @@ def slam(
 
     r = _run(quiet, run_slam, session, mode=mode, vocabulary=vocabulary, features=features, map_first=map_first, pace=pace)
     for w in r.warnings:
-        err.print(f"[yellow]warning: {w}[/]")
+        _warn(w)
     if quiet:
         return
     for name, p in r.passes.items():
@@ -558,7 +565,7 @@ def markers(
     notes: list[str] = []
     n = _run(quiet, run_markers, pdf, session, notes=notes)
     for w in notes:  # markers left out (placeholders): on stderr, --quiet or not
-        err.print(f"[yellow]warning: {w}[/]", highlight=False, soft_wrap=True)
+        _warn(w)
     if not quiet:
         out.print(f"Wrote {pdf}: {n} pages. Print at 100 % (no 'fit to page') and measure the 100 mm bar.")
 
@@ -581,7 +588,7 @@ def init(
         notes: list[str] = []
         paths = _run(quiet, run_init_from_umi, session, from_umi, notes=notes)
         for line in notes:
-            err.print(f"[yellow]warning:[/] {line}", highlight=False, soft_wrap=True)
+            _warn(line)
         if not quiet:
             out.print(f"Wrote {len(paths)} sessions under {session}, one per UMI demo: " + ", ".join(p.parent.name for p in paths))
         return
@@ -612,7 +619,7 @@ def check(
         for line in r.info:
             out.print(line, highlight=False)
     for line in r.warnings:
-        err.print(f"[yellow]warning:[/] {line}", highlight=False, soft_wrap=True)
+        _warn(line)
     for line in r.problems:
         err.print(f"[bold red]problem:[/] {line}", highlight=False, soft_wrap=True)
     if not r.ok:
@@ -739,7 +746,7 @@ def run(
              report=report)
     for s in r.sessions:  # what cannot be trusted, and failures: on stderr, --quiet or not
         for w in s.warnings:
-            err.print(f"[yellow]warning: {s.name}: {w}[/]", highlight=False, soft_wrap=True)
+            _warn(f"{s.name}: {w}")
         if s.failure:
             err.print(f"[bold red]agrumi: error:[/] {s.name}: {s.failure}", highlight=False, soft_wrap=True, markup=True)
     if not quiet:
@@ -778,6 +785,7 @@ def demo(
     preset: str = typer.Option("paper", help="Simulator preset."),
     seed: int = typer.Option(0, help="Random seed."),
     slam: bool = typer.Option(False, "--slam", help="Also run ORB-SLAM3 in both modes (agrumi slam; needs the optional extra agrumi[slam], GPL) and compare it per task."),
+    slam_pace: Optional[float] = typer.Option(None, "--slam-pace", help="With --slam: agrumi slam's --pace (default 3: a third of the video's rate; 1 real time, on a machine with cores to spare)."),
     quiet: bool = QuietOpt,
 ) -> None:
     """Simulate a session and run every pipeline stage on it."""
@@ -788,10 +796,12 @@ def demo(
 
         if importlib.util.find_spec("pyorbslam3") is None:
             _fail(InputError("--slam needs ORB-SLAM3's Python bindings (GPL-3.0): pip install 'agrumi[slam]'"))
-    r = _run(quiet, run_demo, out_dir, preset=preset, seed=seed, slam=slam)
+    if slam_pace is not None and slam_pace < 0:
+        _fail(InputError(f"--slam-pace must be at least 0, got {slam_pace}"))
+    r = _run(quiet, run_demo, out_dir, preset=preset, seed=seed, slam=slam, slam_pace=slam_pace)
     for mode, sr in r.slam.items():
         for w in [sr] if isinstance(sr, str) else sr.warnings:
-            err.print(f"[yellow]warning: ORB-SLAM3 {mode}: {w}[/]")
+            _warn(f"ORB-SLAM3 {mode}: {w}")
     if quiet:
         return
     s = r.simulation

@@ -74,11 +74,13 @@ def run_demo(
     slam: bool = False,
     progress: ProgressFn = no_progress,
     scene: dict | None = None,
+    slam_pace: float | None = None,
 ) -> DemoResult:
     """Simulate a ``preset`` session into ``out_dir`` and run the pipeline on it.
     With ``slam``, ORB-SLAM3 in both modes too (``agrumi slam``, the optional
-    extra), then ``evaluate`` again to compare it per task. ``scene``: the
-    simulator's scene options (``wind``, ``repeating_foliage``).
+    extra), then ``evaluate`` again to compare it per task; ``slam_pace`` is
+    its ``pace`` (None: agrumi slam's default). ``scene``: the simulator's
+    scene options (``wind``, ``repeating_foliage``).
 
     A folder that already holds a simulated session is replaced; any other
     non-empty folder is left alone and reported."""
@@ -117,7 +119,8 @@ def run_demo(
         for mode in MODES:
             with timed(f"slam {mode}", timings):
                 try:
-                    result.slam[mode] = run_slam(out, mode=mode, vocabulary=voc, progress=progress)
+                    result.slam[mode] = run_slam(out, mode=mode, vocabulary=voc, progress=progress,
+                                                 **({} if slam_pace is None else {"pace": slam_pace}))
                 except AgrumiError as e:  # a crash is a result of the comparison, not the end of the demo
                     result.slam[mode] = str(e)
             stages.append(f"slam {mode}")

@@ -695,8 +695,8 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
         result.warnings.append(f"{mask_source}: ORB-SLAM3 may track them and read the camera as still")
     if height < UMI_SLAM_SIZE[1]:
         result.warnings.append(f"{video}: {width}x{height}, smaller than the {UMI_SLAM_SIZE[0]}x{UMI_SLAM_SIZE[1]} UMI runs "
-                               "ORB-SLAM3 at: monocular maps this small came out wrong on simulated sessions whose "
-                               "later tasks track to a few millimetres at that size (docs/benchmarks.md); read its "
+                               "ORB-SLAM3 at: monocular maps this small came out wrong on simulated sessions that "
+                               "track to a few millimetres at that size (docs/benchmarks.md); read its "
                                "figures with care")
     noise = cfg.imu.noise
     T_imu_cam = cfg.imu.T_imu_cam.as_matrix()
