@@ -4,6 +4,8 @@ it is GPL)."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -323,3 +325,37 @@ def test_evaluate_without_any_trajectory_names_every_way_to_one(quick_session, p
     with pytest.raises(InputError, match=r"no trajectory \(run 'agrumi localize' and 'agrumi track' first, or 'agrumi slam'"):
         run_evaluate(root)
     assert not (root / "output" / "evaluation.json").exists()
+
+
+@pytest.mark.parametrize("tracked_by_agrumi", [True, False])
+def test_an_orbslam3_run_that_tracked_nothing_is_in_the_comparison_at_0_percent(quick_session, pristine_output, tmp_path,
+                                                                                 tracked_by_agrumi):
+    """ORB-SLAM3 lost every frame (it does on some sessions: docs/benchmarks.md):
+    a result of the comparison, shown per task at 0 %, not left out of it; with
+    no track either, the evaluation is that result alone, not an error."""
+    from agrumi.evaluate import markdown_table, run_evaluate
+    from agrumi.io import read_tum, write_json, write_umi_camera_trajectory
+
+    drop = () if tracked_by_agrumi else ("localize", "track", "evaluate")
+    root = copy_session(quick_session, pristine_output, tmp_path / "s", drop=drop)
+    t, xyz, q = read_tum(root / "groundtruth" / "trajectory.tum")
+    d = root / "output" / "slam-mono"
+    d.mkdir()
+    lost = np.ones(len(t), bool)
+    lost[[5, 9]] = False  # two frames: too few to align
+    write_umi_camera_trajectory(d / "camera_trajectory.csv", t, xyz, q, lost)
+    write_json(d / "slam.json", {"mode": "mono"})
+    e = run_evaluate(root)
+    m = e.methods["orbslam3-mono"]
+    assert m["session"] == {"n": 0} and len(m["tasks"]) == len(e.tasks) >= 2
+    fractions = [float((~lost[(t >= k["start_time"]) & (t <= k["end_time"])]).mean()) for k in e.tasks]
+    assert [s["tracked_fraction"] for s in m["tasks"]] == pytest.approx(fractions)
+    assert 0 < fractions[0] < 0.01 and fractions[1] == 0
+    assert all(s["task_aligned_sim3"] == {"n": 0} and s["task_aligned_se3"] == {"n": 0} for s in m["tasks"])
+    assert ("smoother" in e.methods) == tracked_by_agrumi
+    table = markdown_table(e)
+    for task, f in zip(e.tasks, fractions):
+        assert f"| orbslam3-mono | {task['index']} | {f:.0%} | - | - | - | - |" in table
+    saved = json.loads((root / "output" / "evaluation.json").read_text())
+    assert saved["methods"]["orbslam3-mono"]["tasks"][1]["tracked_fraction"] == 0.0
+    assert (root / "output" / "figures" / "errors.png").stat().st_size > 0

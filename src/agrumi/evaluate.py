@@ -151,9 +151,10 @@ def session_estimates(session) -> dict[str, Trajectory]:
     return out
 
 
-def agrumi_slam_runs(session) -> list[tuple[str, Trajectory, dict, str]]:
+def agrumi_slam_runs(session) -> list[tuple[str, Trajectory | None, dict, str]]:
     """``agrumi slam``'s trajectories of the session, one per mode it was run in:
-    (name, tracked poses, every frame's row, mode). Times on the session clock."""
+    (name, tracked poses or None where it tracked too few to align, every
+    frame's row, mode). Times on the session clock."""
     from .slam import MODES, output_folder
 
     runs = []
@@ -162,20 +163,24 @@ def agrumi_slam_runs(session) -> list[tuple[str, Trajectory, dict, str]]:
         if not (d / "camera_trajectory.csv").is_file() or not (d / "slam.json").is_file():
             continue
         frames = io.read_umi_camera_trajectory(d / "camera_trajectory.csv")
-        if (~frames["is_lost"]).sum() < 3:
-            continue  # nothing to align: its tracked fraction is in slam.json
-        runs.append((f"orbslam3-{mode}", read(d / "camera_trajectory.csv", "umi"), frames, mode))
+        traj = read(d / "camera_trajectory.csv", "umi") if (~frames["is_lost"]).sum() >= 3 else None
+        runs.append((f"orbslam3-{mode}", traj, frames, mode))
     return runs
+
+
+def tracked_fraction(run: dict, task: dict) -> float:
+    """The fraction of a task's frames ORB-SLAM3 tracked (``run``: its frames and clock offset)."""
+    f = run["frames"]
+    t = f["timestamp"] + run["offset"]
+    inside = (t >= task["start_time"]) & (t <= task["end_time"])
+    return float((~f["is_lost"][inside]).mean()) if inside.any() else 0.0
 
 
 def slam_task_figures(ref: Trajectory, est: Trajectory, run: dict, task: dict, max_diff: float) -> dict:
     """The paper's per-task figures for ORB-SLAM3: the fraction of the task's
     frames it tracked, and its ATE with the task aligned on its own, rigidly
     (SE(3)) and with a scale (Sim(3)), as UMI uses one map per demonstration."""
-    f = run["frames"]
-    t = f["timestamp"] + run["offset"]
-    inside = (t >= task["start_time"]) & (t <= task["end_time"])
-    out = {"tracked_fraction": float((~f["is_lost"][inside]).mean()) if inside.any() else 0.0}
+    out = {"tracked_fraction": tracked_fraction(run, task)}
     m = (est.t + run["offset"] >= task["start_time"]) & (est.t + run["offset"] <= task["end_time"])
     sub = Trajectory(est.t[m], est.p[m], est.R[m])
     for al in ("se3", "sim3"):
@@ -238,11 +243,15 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
         off = estimate_offset(raw.t, raw.R, o.t, o.R) if orbslam_offset is None else orbslam_offset
         candidates["orbslam3"] = (o, alignment, off)
         slam_runs["orbslam3"] = {"frames": io.read_umi_camera_trajectory(orbslam), "offset": off}
-    else:
-        for name, traj, frames, mode in own_slam:
-            # a monocular map has no scale: only a similarity can align it
-            candidates[name] = (traj, "sim3" if mode == "mono" else ("se3" if alignment == "none" else alignment), 0.0)
-            slam_runs[name] = {"frames": frames, "offset": 0.0, "mode": mode}
+    untracked: dict[str, tuple[str, dict]] = {}  # ORB-SLAM3 runs that tracked too few frames to align
+    for name, traj, frames, mode in own_slam:
+        # a monocular map has no scale: only a similarity can align it
+        al = "sim3" if mode == "mono" else ("se3" if alignment == "none" else alignment)
+        if traj is None:
+            untracked[name] = (al, {"frames": frames, "offset": 0.0, "mode": mode})
+            continue
+        candidates[name] = (traj, al, 0.0)
+        slam_runs[name] = {"frames": frames, "offset": 0.0, "mode": mode}
     for name, (path, fmt) in (estimates or {}).items():
         candidates[name] = (read(path, fmt), alignment, 0.0)
     estimated_hand_eye = isinstance(T_body_cam, str)
@@ -265,6 +274,12 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
         result.methods[name] = {"alignment": al, "offset_s": off, "scale": res["alignment"]["scale"], "session": summary(res),
                                 "tasks": per_task}
         result.series[name] = res
+    for name, (al, run) in untracked.items():
+        # ORB-SLAM3 ran and lost (nearly) every frame: that is its result in the
+        # comparison, shown per task, not left out of it
+        result.methods[name] = {"alignment": al, "offset_s": 0.0, "scale": None, "session": {"n": 0},
+                                "tasks": [{"n": 0, "tracked_fraction": tracked_fraction(run, t), "task_aligned_se3": {"n": 0},
+                                           "task_aligned_sim3": {"n": 0}} for t in tasks]}
     progress("evaluate", 2, 3)
     with io.staged_outputs(session.output, "evaluate", owned=("evaluation.json", "figures")) as stage:
         figs = stage / "figures"

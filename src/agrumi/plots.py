@@ -86,7 +86,8 @@ def plot_errors_over_time(path: Path, series: dict, tasks) -> None:
     a0.set_ylabel("position error (mm)")
     a1.set_ylabel("orientation error (deg)")
     a1.set_xlabel("session time (s)")
-    a0.legend(fontsize=8, ncol=len(series))
+    if series:  # none when ORB-SLAM3 tracked too little to align and nothing else was run
+        a0.legend(fontsize=8, ncol=len(series))
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
