@@ -340,32 +340,6 @@ def test_monocular_orbslam3_tracks_every_task_to_a_few_millimetres(umi_size_sess
 
 
 @needs_orbslam3
-def test_mono_inertial_feeds_the_imu_and_records_each_imu_initialisation(slam_session, vocabulary_file):
-    """agrumi slam's default mode, one lap at the video's rate: the IMU on the
-    session clock, one row per frame, and the IMU's state per frame agreeing
-    with slam.json's count of initialisations, the log's reasons counted.
-    How well it tracks is not asserted (docs/benchmarks.md: ORB-SLAM3's
-    early-IMU rules reset its maps on these sessions)."""
-    from agrumi.slam import LOG_EVENTS, imu_summary, run_slam
-
-    r = run_slam(slam_session, mode="mono-inertial", vocabulary=vocabulary_file, map_first=False, pace=1.0)
-    [(name, lap)] = r.passes.items()
-    assert name == "track" and lap["error"] is None and lap["frames_reported"] == lap["frames"]
-    d = slam_session / "output" / "slam-mono-inertial"
-    frames = io.read_slam_frames(d / "slam_frames.csv")
-    meta = json.loads((d / "slam.json").read_text())
-    assert meta["imu_time_offset_s"] is not None and meta["frames"] == len(frames["frame"])
-    on = frames["imu_initialized"].astype(bool)
-    assert imu_summary(on) == {k: lap[k] for k in ("imu_initializations", "imu_initialized_fraction")}
-    # every reason counted (log_events is checked on known lines above); ORB-SLAM3 began a map at least once
-    assert set(meta["orbslam3_log"]) == set(LOG_EVENTS) and (d / "orbslam3.log").is_file()
-    assert lap["maps"] >= 1 and meta["orbslam3_log"]["new_map"] >= 1
-    rows = io.read_umi_camera_trajectory(d / "camera_trajectory.csv")
-    tracked = frames["tracked"].astype(bool)
-    assert np.array_equal(~tracked, rows["is_lost"].astype(bool))
-
-
-@needs_orbslam3
 def test_a_bad_vocabulary_is_refused_before_orbslam3_starts(slam_session, tmp_path):
     bad = tmp_path / "voc.txt"
     bad.write_text("10 4 0 0\n0 1 " + " ".join(["0"] * 32) + " 1.0")
@@ -421,3 +395,21 @@ def test_demo_with_slam_compares_orbslam3_in_both_modes_per_task(vocabulary_file
     assert len(ev["tasks"]) == len(tasks)
     for step in ("slam: vocabulary", "slam mono", "slam mono-inertial", "evaluate with ORB-SLAM3"):
         assert f"│ {step} " in p.stdout, step
+    # mono-inertial: the IMU on the session clock, the IMU's state per frame
+    # agreeing with slam.json's count of initialisations, the log's reasons
+    # counted. How well it tracks is not asserted (docs/benchmarks.md:
+    # ORB-SLAM3's early-IMU rules reset its maps on these sessions)
+    from agrumi.slam import LOG_EVENTS, imu_summary
+
+    d = out / "output" / "slam-mono-inertial"
+    frames = io.read_slam_frames(d / "slam_frames.csv")
+    meta = json.loads((d / "slam.json").read_text())
+    lap = meta["passes"][meta["trajectory_from"]]
+    assert meta["imu_time_offset_s"] is not None and meta["frames"] == len(frames["frame"]) == lap["frames_reported"]
+    on = frames["imu_initialized"].astype(bool)
+    assert imu_summary(on) == {k: lap[k] for k in ("imu_initializations", "imu_initialized_fraction")}
+    # every reason counted (log_events is checked on known lines above); ORB-SLAM3 began a map at least once
+    assert set(meta["orbslam3_log"]) == set(LOG_EVENTS) and (d / "orbslam3.log").is_file()
+    assert lap["maps"] >= 1 and meta["orbslam3_log"]["new_map"] >= 1
+    rows = io.read_umi_camera_trajectory(d / "camera_trajectory.csv")
+    assert np.array_equal(~frames["tracked"].astype(bool), rows["is_lost"].astype(bool))

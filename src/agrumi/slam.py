@@ -66,16 +66,17 @@ DEFAULT_PACE = 3.0
 #: monocular map can be wrong throughout: hand runs on quick seed 0, per task
 #: Sim(3) 405 and 474 mm at 480x360, the first untracked and the second 305
 #: mm at 640x480, 3.2 and 1.8 mm at 960x720 (benchmarks/slam.py
-#: --onboard-size: docs/benchmarks.md). The first task can stay wrong at
-#: 960x720: hand runs on quick seed 1, its Sim(3) 69.1, 73.1 mm and untracked
-#: (paces 1, 3, 1; the second task 1.0, 0.8, 17.7 mm), and 66.9, 68.1 mm with
-#: a third lap over the video before the kept one (the second 0.6, 0.8 mm):
-#: more laps are not the cure. Why, from that run's trajectory aligned in 1 s
-#: windows: every window fits to 0.3-4.3 mm, but the map's scale is 3.39,
-#: 3.65, 3.15 in the first three seconds (the approach to the first apple)
-#: and 2.91-2.92 from the fourth on. The map's start has another scale than
-#: the rest, which no lap or loop closure put right; one alignment per task
-#: cannot absorb it
+#: --onboard-size: docs/benchmarks.md). With the mapping lap played forwards
+#: the first task could stay wrong at 960x720: hand runs on quick seed 1, its
+#: Sim(3) 69.1, 73.1 mm and untracked (paces 1, 3, 1; the second task 1.0,
+#: 0.8, 17.7 mm), and 66.9, 68.1 mm with a third lap over the video before
+#: the kept one (the second 0.6, 0.8 mm): more laps were not the cure. Why,
+#: from that run's trajectory aligned in 1 s windows: every window fits to
+#: 0.3-4.3 mm, but the map's scale is 3.39, 3.65, 3.15 in the first three
+#: seconds (the approach to the first apple) and 2.91-2.92 from the fourth
+#: on. The map's start had another scale than the rest, which no lap or loop
+#: closure put right; one alignment per task cannot absorb it. MAP_BACKWARDS
+#: is the cure
 UMI_SLAM_SIZE = (960, 720)
 #: monocular, the mapping lap plays the video from its last frame to its
 #: first, so the map begins at the session's end and has grown over the whole
@@ -85,7 +86,12 @@ UMI_SLAM_SIZE = (960, 720)
 #: first apple and kept that start's other scale (UMI_SLAM_SIZE). Hand runs
 #: at 960x720, pace 3, per task Sim(3): quick seed 1, 0.8 and 0.8 mm (forwards
 #: 67-73 and 1 mm); seed 0, 1.1 and 0.9 mm, all frames tracked (forwards 48.7
-#: mm at 55 % and 3.1 mm); seed 10, 1.4 and 1.5 mm. Not with an IMU: played
+#: mm at 55 % and 3.1 mm); seed 2, 0.8 and 0.9 (forwards 79.1 and 1.0); seed
+#: 3, 1.8 and 1.1, and 189.7 and 1.5 in a run beside a test suite (forwards
+#: none of its frames tracked: it starts with 5 s of the camera nearly
+#: still); seed 4, 1.3 and 1.2 (forwards 47.2 at 56 % and 1.1); seed 10, 1.4
+#: and 1.5 mm. benchmarks/slam.py --modes mono:forwards mono:backwards
+#: compares the two (docs/benchmarks.md). Not with an IMU (not tried): played
 #: backwards, a gyro's bias changes sign and the velocity jumps where the
 #: laps meet, which ORB-SLAM3's preintegration cannot take
 MAP_BACKWARDS = True
