@@ -247,11 +247,12 @@ def run_evaluate(session_path: str | Path, *, gt: str | Path | None = None, gt_f
     for name, traj, frames, mode in own_slam:
         # a monocular map has no scale: only a similarity can align it
         al = "sim3" if mode == "mono" else ("se3" if alignment == "none" else alignment)
+        run = {"frames": frames, "offset": 0.0, "mode": mode}
         if traj is None:
-            untracked[name] = (al, {"frames": frames, "offset": 0.0, "mode": mode})
-            continue
-        candidates[name] = (traj, al, 0.0)
-        slam_runs[name] = {"frames": frames, "offset": 0.0, "mode": mode}
+            untracked[name] = (al, run)
+        else:
+            candidates[name] = (traj, al, 0.0)
+            slam_runs[name] = run
     for name, (path, fmt) in (estimates or {}).items():
         candidates[name] = (read(path, fmt), alignment, 0.0)
     estimated_hand_eye = isinstance(T_body_cam, str)
