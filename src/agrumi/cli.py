@@ -785,7 +785,7 @@ def demo(
     preset: str = typer.Option("paper", help="Simulator preset."),
     seed: int = typer.Option(0, help="Random seed."),
     slam: bool = typer.Option(False, "--slam", help="Also run ORB-SLAM3 in both modes (agrumi slam; needs the optional extra agrumi[slam], GPL) and compare it per task."),
-    slam_pace: Optional[float] = typer.Option(None, "--slam-pace", help="With --slam: agrumi slam's --pace (default 3: a third of the video's rate; 1 real time, on a machine with cores to spare)."),
+    slam_pace: Optional[float] = typer.Option(None, "--slam-pace", min=0.0, help="With --slam: agrumi slam's --pace (default 3: a third of the video's rate; 1 real time, on a machine with cores to spare)."),
     quiet: bool = QuietOpt,
 ) -> None:
     """Simulate a session and run every pipeline stage on it."""
@@ -796,8 +796,6 @@ def demo(
 
         if importlib.util.find_spec("pyorbslam3") is None:
             _fail(InputError("--slam needs ORB-SLAM3's Python bindings (GPL-3.0): pip install 'agrumi[slam]'"))
-    if slam_pace is not None and slam_pace < 0:
-        _fail(InputError(f"--slam-pace must be at least 0, got {slam_pace}"))
     r = _run(quiet, run_demo, out_dir, preset=preset, seed=seed, slam=slam, slam_pace=slam_pace)
     for mode, sr in r.slam.items():
         for w in [sr] if isinstance(sr, str) else sr.warnings:
