@@ -202,10 +202,11 @@ class SlamJob:
     mask: np.ndarray | None  # (H, W) bool: pixels blanked (the gripper)
     crash_after: int | None = None
     frame_period_s: float = 0.0  # the least time between two frames (0: as fast as it goes)
-    #: the mapping lap plays the video backwards (laps == 2, no IMU): see MAP_BACKWARDS
+    #: the mapping lap, if there is one (laps == 2), plays the video backwards: see MAP_BACKWARDS
     map_backwards: bool = False
 
     def backwards(self, lap: int) -> bool:
+        """Whether lap ``lap`` plays the video backwards: only a mapping lap does."""
         return self.map_backwards and self.laps > 1 and lap == 0
 
 
@@ -718,7 +719,7 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
         crash = os.environ.get(CRASH_ENV)
         job = SlamJob(str(video.resolve()), str(settings), str(voc), str(work), str(work / "orbslam3.log"), "trajectory.txt",
                       inertial, t_frames, len(names), imu, T_imu_cam, mask, int(crash) if crash else None,
-                      pace / fps if pace > 0 else 0.0, map_backwards=bool(MAP_BACKWARDS if map_backwards is None else map_backwards) and map_first and not inertial)
+                      pace / fps if pace > 0 else 0.0, map_backwards=bool(MAP_BACKWARDS if map_backwards is None else map_backwards) and not inertial)
         laps, info = run_laps(job, names, progress)
         passes = dict(zip(names, laps))
         if info.get("save_failed"):
@@ -739,7 +740,7 @@ def run_slam(session_path: str | Path, mode: str = "mono-inertial", vocabulary: 
         result.tracked_fraction = result.passes[final_name]["tracked_fraction"]
         result.map_resets = result.passes[final_name]["map_resets"]
         result.ms_per_frame = result.passes[final_name]["ms_per_frame_median"]
-        meta = {"mode": mode, "map_first": map_first, "map_lap": ("backwards" if job.map_backwards else "forwards") if map_first else None,
+        meta = {"mode": mode, "map_first": map_first, "map_lap": ("backwards" if job.backwards(0) else "forwards") if map_first else None,
                 "pace": pace, "trajectory_from": final_name, "features": features,
                 "vocabulary": voc_info, "imu_time_offset_s": offset if inertial else None,
                 "imu_time_offset_source": offset_source if inertial else None, "mask_polygons": len(cfg.mask_polygons), "mask": mask_source, "masked_fraction": float(mask.mean()),
