@@ -15,8 +15,8 @@ def test_frames_reversed_are_the_frames_backwards_with_their_numbers(tmp_path, n
         for i in range(n):
             w.write(np.roll(base, 3 * i, axis=1))  # each frame different, so a misplaced one shows
     with VideoReader(path) as r:
+        keyframes = r.index().keyframes
         forwards = [np.array(f) for f in r.frames(gray=True, threads=1)]
-        keyframes = VideoReader(path).index().keyframes
     assert len(forwards) == n and (len(keyframes) > 1) == (gop < n)
     with VideoReader(path) as r:
         back = list(r.frames_reversed(gray=True, threads=1))
