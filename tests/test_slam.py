@@ -366,7 +366,9 @@ def test_demo_with_slam_compares_orbslam3_in_both_modes_per_task(vocabulary_file
     in the timings. Fed as fast as it goes (``--slam-pace 0``) to keep the
     test short; its accuracy is the test above's (480x360 is below UMI's size,
     which the demo warns about). The vocabulary is the module's, given as
-    ORBvoc.txt would be (PYORBSLAM3_VOCAB), so nothing is trained here."""
+    ORBvoc.txt would be (PYORBSLAM3_VOCAB), so nothing is trained here. Its
+    cost (pytest --durations, one process, by hand): 82-94 s; the
+    mono-inertial test whose checks it took over cost 27 s."""
     from conftest import QUICK_SEED
 
     monkeypatch.setenv("PYORBSLAM3_VOCAB", str(vocabulary_file))
