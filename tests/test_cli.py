@@ -73,3 +73,73 @@ def test_demo_reports_the_session_it_made(demo_result):
     ev = demo_result.evaluation
     assert set(ev.methods) == {"smoother", "eskf", "rl", "markers"} and len(ev.methods["smoother"]["tasks"]) == 2
     assert (demo_result.session / "output/figures/errors.png").is_file()
+
+
+def test_a_session_is_reused_only_while_simulate_would_write_it_again(quick_session, tmp_path):
+    """``agrumi demo`` skips the render when the folder holds, untouched, the
+    session its arguments make: the same preset, options and seed, by this
+    agrumi, every file simulate wrote there and unchanged, none added. The
+    pipeline's output/ is not part of it. The shared session is read only:
+    the folders a case changes are copies."""
+    import shutil
+
+    from builders import copy_session
+
+    from agrumi.sim.session import MANIFEST, reusable_session
+    from conftest import QUICK_SEED
+
+    s = copy_session(quick_session, None, tmp_path / "s")  # its folders linked
+    r = reusable_session(s, "quick", QUICK_SEED)
+    assert r is not None and r.path == s and r.n_tasks == 2
+    assert r.onboard_frames == len(read_tum(s / "groundtruth/trajectory.tum")[0])
+    for preset, seed, options in (("quick", QUICK_SEED + 1, {}), ("paper", QUICK_SEED, {}), ("quick", QUICK_SEED, {"wind": 3.0}),
+                                  ("quick", QUICK_SEED, {"onboard_size": (960, 720)})):
+        assert reusable_session(s, preset, seed, **options) is None, (preset, seed, options)
+    (s / "output").mkdir()
+    (s / "output" / "anything.txt").write_text("the pipeline's, not the simulator's")
+    assert reusable_session(s, "quick", QUICK_SEED) is not None
+    # a changed file, an added one, a lost one, a manifest that is not one
+    (s / "onboard").unlink()
+    shutil.copytree(quick_session / "onboard", s / "onboard")
+    assert reusable_session(s, "quick", QUICK_SEED) is not None
+    data = bytearray((s / "onboard/imu_data.json").read_bytes())
+    data[-3] = ord(" ") if data[-3] != ord(" ") else ord("\n")
+    (s / "onboard/imu_data.json").write_bytes(bytes(data))
+    assert reusable_session(s, "quick", QUICK_SEED) is None
+    shutil.copy2(quick_session / "onboard/imu_data.json", s / "onboard/imu_data.json")
+    (s / "onboard/notes.txt").write_text("mine")
+    assert reusable_session(s, "quick", QUICK_SEED) is None
+    (s / "onboard/notes.txt").unlink()
+    (s / "onboard/gripper_calibration.mp4").unlink()
+    assert reusable_session(s, "quick", QUICK_SEED) is None
+    shutil.copy2(quick_session / "onboard/gripper_calibration.mp4", s / "onboard/gripper_calibration.mp4")
+    assert reusable_session(s, "quick", QUICK_SEED) is not None
+    (s / "groundtruth").unlink()
+    shutil.copytree(quick_session / "groundtruth", s / "groundtruth")
+    (s / MANIFEST).write_text("[1, 2")
+    assert reusable_session(s, "quick", QUICK_SEED) is None
+
+
+def test_demo_fresh_renders_again(quick_session, tmp_path, monkeypatch):
+    """``--fresh`` renders even a session that could be reused; without it
+    the render is skipped (the stages then run: a stand-in for the first one
+    stops the demo there, so nothing is run for real)."""
+    import agrumi.pipeline
+    import agrumi.stages
+    from builders import copy_session
+
+    from agrumi.errors import InputError
+    from conftest import QUICK_SEED
+
+    def simulate(*a, **k):
+        raise InputError("the simulator was called")
+
+    def run_if_needed(name, *a, **k):
+        raise InputError(f"the stages began with {name}")
+
+    monkeypatch.setattr(agrumi.pipeline, "simulate", simulate)
+    monkeypatch.setattr(agrumi.stages, "run_if_needed", run_if_needed)
+    s = copy_session(quick_session, None, tmp_path / "s")
+    for flags, said in (([], "the stages began with segment"), (["--fresh"], "the simulator was called")):
+        res = runner.invoke(app, ["demo", str(s), "--preset", "quick", "--seed", str(QUICK_SEED), "-q", *flags])
+        assert res.exit_code == 1 and said in res.output, (flags, res.output)

@@ -359,7 +359,8 @@ def test_a_backwards_mapping_lap_is_refused_with_an_imu(slam_session):
 
 
 @needs_orbslam3
-def test_demo_with_slam_compares_orbslam3_in_both_modes_per_task(vocabulary_file, tmp_path, monkeypatch):
+def test_demo_with_slam_compares_orbslam3_in_both_modes_per_task(vocabulary_file, quick_session, pristine_output, tmp_path,
+                                                                 monkeypatch):
     """``agrumi demo --slam`` as a user runs it, on the quick preset: the
     pipeline, ORB-SLAM3 in both modes, then evaluate again, with ORB-SLAM3 per
     task beside agrumi's methods in evaluation.json, in the table printed and
@@ -368,11 +369,17 @@ def test_demo_with_slam_compares_orbslam3_in_both_modes_per_task(vocabulary_file
     which the demo warns about). The vocabulary is the module's, given as
     ORBvoc.txt would be (PYORBSLAM3_VOCAB), so nothing is trained here. Its
     cost (pytest --durations, one process, by hand): 82-94 s; the
-    mono-inertial test whose checks it took over cost 27 s."""
+    mono-inertial test whose checks it took over cost 27 s.
+
+    The folder holds the tests' session (conftest's demo, the same preset and
+    seed), untouched: the demo reuses it instead of rendering it again, as it
+    would for a user who ran ``agrumi demo`` first, and its stages then give
+    what they gave there."""
+    from builders import copy_session
     from conftest import QUICK_SEED
 
     monkeypatch.setenv("PYORBSLAM3_VOCAB", str(vocabulary_file))
-    out = tmp_path / "demo"
+    out = copy_session(quick_session, None, tmp_path / "demo")
     p = subprocess.run([sys.executable, "-m", "agrumi", "demo", str(out), "--preset", "quick", "--seed", str(QUICK_SEED),
                         "--slam", "--slam-pace", "0"], capture_output=True, text=True, timeout=1200)
     assert p.returncode == 0, p.stderr[-2000:]
@@ -395,8 +402,11 @@ def test_demo_with_slam_compares_orbslam3_in_both_modes_per_task(vocabulary_file
             assert s["tracked_fraction"] == pytest.approx(frames["tracked"][inside].mean())
             assert f"| orbslam3-{mode} | {task['index']} | {s['tracked_fraction']:.0%} |" in p.stdout
     assert len(ev["tasks"]) == len(tasks)
-    for step in ("slam: vocabulary", "slam mono", "slam mono-inertial", "evaluate with ORB-SLAM3"):
+    for step in ("simulate: reused", "slam: vocabulary", "slam mono", "slam mono-inertial", "evaluate with ORB-SLAM3"):
         assert f"│ {step} " in p.stdout, step
+    assert "Stages run: simulate (reused), load session, segment," in p.stdout
+    first = json.loads((pristine_output / "evaluation.json").read_text())
+    assert ev["methods"]["smoother"] == first["methods"]["smoother"] and ev["tasks"] == first["tasks"]
     # mono-inertial: the IMU on the session clock, the IMU's state per frame
     # agreeing with slam.json's count of initialisations, the log's reasons
     # counted. How well it tracks is not asserted (docs/benchmarks.md:

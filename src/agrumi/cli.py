@@ -786,9 +786,11 @@ def demo(
     seed: int = typer.Option(0, help="Random seed."),
     slam: bool = typer.Option(False, "--slam", help="Also run ORB-SLAM3 in both modes (agrumi slam; needs the optional extra agrumi[slam], GPL) and compare it per task."),
     slam_pace: Optional[float] = typer.Option(None, "--slam-pace", min=0.0, help="With --slam: agrumi slam's --pace (default 3: a third of the video's rate; 1 real time, on a machine with cores to spare)."),
+    fresh: bool = typer.Option(False, "--fresh", help="Render the session again even when the folder holds the same one, untouched."),
     quiet: bool = QuietOpt,
 ) -> None:
-    """Simulate a session and run every pipeline stage on it."""
+    """Simulate a session and run every pipeline stage on it. A folder that
+    holds the session these options make, untouched, is not rendered again."""
     from .pipeline import run_demo
 
     if slam:
@@ -796,7 +798,7 @@ def demo(
 
         if importlib.util.find_spec("pyorbslam3") is None:
             _fail(InputError("--slam needs ORB-SLAM3's Python bindings (GPL-3.0): pip install 'agrumi[slam]'"))
-    r = _run(quiet, run_demo, out_dir, preset=preset, seed=seed, slam=slam, slam_pace=slam_pace)
+    r = _run(quiet, run_demo, out_dir, preset=preset, seed=seed, slam=slam, slam_pace=slam_pace, fresh=fresh)
     for mode, sr in r.slam.items():
         for w in [sr] if isinstance(sr, str) else sr.warnings:
             _warn(f"ORB-SLAM3 {mode}: {w}")

@@ -15,7 +15,7 @@ from .config import load_session
 from .errors import InputError
 from .io import read_json
 from .progress import ProgressFn, no_progress
-from .sim.session import SimulationResult, simulate
+from .sim.session import SimulationResult, reusable_session, simulate
 
 
 @dataclass
@@ -75,6 +75,7 @@ def run_demo(
     progress: ProgressFn = no_progress,
     scene: dict | None = None,
     slam_pace: float | None = None,
+    fresh: bool = False,
 ) -> DemoResult:
     """Simulate a ``preset`` session into ``out_dir`` and run the pipeline on it.
     With ``slam``, ORB-SLAM3 in both modes too (``agrumi slam``, the optional
@@ -82,8 +83,11 @@ def run_demo(
     its ``pace`` (None: agrumi slam's default). ``scene``: the simulator's
     scene options (``wind``, ``repeating_foliage``).
 
-    A folder that already holds a simulated session is replaced; any other
-    non-empty folder is left alone and reported."""
+    A folder that already holds the session these arguments make, untouched
+    (sim.session.reusable_session), is reused instead of rendered again,
+    unless ``fresh``; the stages run again on it either way. A folder that
+    holds another simulated session is replaced; any other non-empty folder is
+    left alone and reported."""
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()) and not _is_agrumi_session(out):
         raise InputError(f"{out}: exists and does not hold an agrumi demo session; choose another folder")
@@ -91,10 +95,14 @@ def run_demo(
 
     start_background_warm_up()  # numba's first compile, on whatever core the stages leave idle
     timings: list[tuple[str, float, float]] = []
-    with timed("simulate", timings):
-        sim = simulate(out, preset, seed=seed, overwrite=True, progress=progress, **(scene or {}))
+    with timed("simulate: reused", timings):  # hashing what is there: well under a second
+        sim = None if fresh else reusable_session(out, preset, seed, **(scene or {}))
+    stages = ["simulate (reused)" if sim else "simulate", "load session"]
+    if sim is None:
+        timings.pop()
+        with timed("simulate", timings):
+            sim = simulate(out, preset, seed=seed, overwrite=True, progress=progress, **(scene or {}))
     session = load_session(out)
-    stages = ["simulate", "load session"]
     gt = session.config.groundtruth
     tasks = read_json(session.path(gt.events))["tasks"] if gt and gt.events else []
     result = DemoResult(out, sim, tasks, stages, timings=timings)

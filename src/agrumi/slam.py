@@ -447,11 +447,10 @@ def train_vocabulary_from_videos(videos: list[tuple[Path, list]], out: Path | No
     info); with ``out`` the vocabulary is also written there."""
     from . import vocabulary as vb
     from .segment import mask_image
-    from .stages import sha256_file
     from .video import VideoReader
 
     p = {**VOCAB_PARAMS, **params}
-    hashes = [sha256_file(Path(v)) for v, _ in videos]
+    hashes = [io.sha256_file(Path(v)) for v, _ in videos]
     cached = io.cached_vocabulary_path(io.cache_key(hashes, p))
     info = {"source": "trained", "trained_on": [str(v) for v, _ in videos], "parameters": p, "cache": str(cached)}
     if not cached.is_file():

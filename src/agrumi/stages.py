@@ -161,22 +161,6 @@ PRODUCER = {name: st.name for st in STAGES.values() for name in st.writes}
 
 
 # -- hashing ------------------------------------------------------------------------------
-def sha256_file(path: Path, cache: dict | None = None) -> str:
-    """A file's sha256; ``cache`` {path: [size, mtime_ns, sha]} skips rereading
-    an unchanged multi-GB video."""
-    st = path.stat()
-    key = str(path)
-    if cache is not None and key in cache and cache[key][:2] == [st.st_size, st.st_mtime_ns]:
-        return cache[key][2]
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    if cache is not None:
-        cache[key] = [st.st_size, st.st_mtime_ns, h.hexdigest()]
-    return h.hexdigest()
-
-
 def _outputs_of(output: Path, names) -> list[Path]:
     paths = []
     for n in names:
@@ -205,7 +189,7 @@ def stage_inputs(stage: Stage, session: Session, cache: dict | None = None) -> d
     files = {}
     for p in stage.media(session) + [session.output / n for n in stage.reads + stage.optional_reads]:
         if p.is_file():
-            files[_rel(p, session)] = sha256_file(p, cache)
+            files[_rel(p, session)] = io.sha256_file(p, cache)
     return {"session_yaml_fields": _config_fields(raw if isinstance(raw, dict) else {}, stage.fields), "files": files}
 
 
@@ -233,7 +217,7 @@ def read_record(session: Session, stage: str) -> dict | None:
 
 
 def write_record(session: Session, stage: Stage, params: dict, inputs: dict, seconds: float, cache: dict) -> dict:
-    outputs = {_rel(p, session): sha256_file(p, cache) for p in _outputs_of(session.output, stage.writes)}
+    outputs = {_rel(p, session): io.sha256_file(p, cache) for p in _outputs_of(session.output, stage.writes)}
     rec = {"stage": stage.name, "agrumi_version": __version__, "parameters": params, "inputs": inputs, "outputs": outputs,
            "seconds": round(seconds, 3), "hash_cache": cache}
     io.write_json(record_path(session, stage.name), rec)
@@ -260,7 +244,7 @@ def up_to_date(session: Session, stage: Stage, params: dict) -> tuple[bool, str]
         return False, f"input {changed[0][0]} changed"
     outputs = {_rel(p, session): p for p in _outputs_of(session.output, stage.writes)}
     recorded = rec.get("outputs") or {}
-    if set(outputs) != set(recorded) or any(sha256_file(p, cache) != recorded[k] for k, p in outputs.items()):
+    if set(outputs) != set(recorded) or any(io.sha256_file(p, cache) != recorded[k] for k, p in outputs.items()):
         return False, "its outputs changed or are missing"
     return True, ""
 

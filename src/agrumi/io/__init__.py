@@ -30,6 +30,7 @@ from .files import (  # noqa: F401
     read_if_present,
     read_json,
     read_yaml,
+    sha256_file,
     write_csv,
     write_json,
     write_text,

@@ -5,6 +5,7 @@ field checks every reader shares.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import math
 import os
@@ -146,6 +147,22 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def sha256_file(path: Path, cache: dict | None = None) -> str:
+    """A file's sha256; ``cache`` {path: [size, mtime_ns, sha]} skips rereading
+    an unchanged multi-GB video."""
+    st = path.stat()
+    key = str(path)
+    if cache is not None and key in cache and cache[key][:2] == [st.st_size, st.st_mtime_ns]:
+        return cache[key][2]
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    if cache is not None:
+        cache[key] = [st.st_size, st.st_mtime_ns, h.hexdigest()]
+    return h.hexdigest()
 
 
 def write_text(path: str | Path, text: str) -> None:

@@ -20,7 +20,7 @@ import numpy as np
 from .. import __version__, io
 from ..camera import UMI_GOPRO_2_7K
 from ..config import ImuNoise, Transform, validate_config
-from ..errors import InputError
+from ..errors import AgrumiError, InputError
 from ..geometry import invert
 from ..imu import GRAVITY_M_S2, UMI_GOPRO_T_IMU_CAM
 from ..progress import ProgressFn, no_progress
@@ -191,6 +191,7 @@ def simulate(
     tmp.mkdir(parents=True)
     try:
         result = _write_session(tmp, p, seed, workers, progress)
+        _write_manifest(tmp, p, seed, result)
         if out.exists():
             trash = out.parent / f".{out.name}.old-{os.getpid()}"
             out.rename(trash)
@@ -202,6 +203,62 @@ def simulate(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return SimulationResult(out, result.duration_s, result.n_tasks, result.onboard_frames, result.external_frames)
+
+
+#: what simulate made a session with (its preset, seed and agrumi version) and
+#: the sha256 of every file it wrote: with it ``agrumi demo`` can tell an
+#: untouched session made with the same arguments, and reuse it instead of
+#: rendering it again. Deterministic (no paths, no times), as the rest is.
+MANIFEST = "groundtruth/simulation.json"
+
+
+def _session_files(root: Path) -> list[Path]:
+    """Every file of the session simulate wrote: all but the pipeline's output/
+    and the manifest, through linked folders too (a user may link the videos in)."""
+    files = []
+    for d, dirs, names in os.walk(root, followlinks=True):
+        if Path(d) == root:
+            dirs[:] = [n for n in dirs if n != "output"]
+        files += [Path(d) / n for n in names]
+    return sorted(f for f in files if f.relative_to(root).as_posix() != MANIFEST)
+
+
+def _made_with_parameters(p: Preset, seed: int) -> dict:
+    import dataclasses
+    import json
+
+    return json.loads(json.dumps({"preset": dataclasses.asdict(p), "seed": seed}))
+
+
+def _write_manifest(root: Path, p: Preset, seed: int, result: SimulationResult) -> None:
+    io.write_json(root / MANIFEST, {
+        "agrumi_version": __version__,
+        "parameters": _made_with_parameters(p, seed),
+        "result": {"duration_s": result.duration_s, "n_tasks": result.n_tasks, "onboard_frames": result.onboard_frames,
+                   "external_frames": result.external_frames},
+        "files": {f.relative_to(root).as_posix(): io.sha256_file(f) for f in _session_files(root)},
+    })
+
+
+def reusable_session(out_dir: str | Path, preset: str | Preset, seed: int, **options) -> SimulationResult | None:
+    """The session in ``out_dir`` when simulate would write the same one now:
+    its manifest names the same preset (``options`` as simulate takes them),
+    seed and agrumi version, and every file it lists is there, unchanged, with
+    no other. None otherwise, or when the manifest cannot be read."""
+    out = Path(out_dir)
+    p = preset if isinstance(preset, Preset) else get_preset(preset, **options)
+    try:
+        m = io.read_json(out / MANIFEST)
+        if (m["agrumi_version"] != __version__ or m["parameters"] != _made_with_parameters(p, seed)):
+            return None
+        files = {f.relative_to(out).as_posix(): f for f in _session_files(out)}
+        if set(files) != set(m["files"]) or any(io.sha256_file(f) != m["files"][k] for k, f in files.items()):
+            return None
+        r = m["result"]
+        return SimulationResult(out, float(r["duration_s"]), int(r["n_tasks"]), int(r["onboard_frames"]),
+                                {str(k): int(v) for k, v in r["external_frames"].items()})
+    except (AgrumiError, OSError, KeyError, TypeError, ValueError, AttributeError):
+        return None  # no manifest, or not one we wrote: render again
 
 
 def _T(T: np.ndarray) -> dict:
