@@ -13,13 +13,22 @@ For each preset it measures
   duration (< 1 means faster than real time).
 
     python benchmarks/simulate.py [--presets quick paper] [--frames 60] [--clip 120] [--repeat 1]
+    python benchmarks/simulate.py --baseline OLD_CHECKOUT [--presets ...] [--clip 120] [--repeat 3]
 
-It prints a Markdown table (the one in docs/benchmarks.md).
+It prints a Markdown table (the one in docs/benchmarks.md). With
+``--baseline``, only the renderers: each camera's ``--clip`` consecutive
+frames rendered on one core by the old checkout's ``src/`` and by this one,
+each in its own process, alternated ``--repeat`` times (median CPU ms per
+frame, and their ratio per repeat), and whether the two gave the same frames
+byte for byte (a sha256 of every frame).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
+import subprocess
 import os
 import platform
 import statistics
@@ -94,6 +103,43 @@ def encoder_floor(preset_name: str, clip: int, seed: int = 0) -> list[tuple[str,
     return rows
 
 
+def render_clip(preset_name: str, clip: int, seed: int = 0) -> dict[str, tuple[float, str]]:
+    """{camera: (render CPU s per frame, sha256 of the frames)} for ``clip``
+    consecutive frames from the middle of the session, one core."""
+    duration, cams = _cameras(preset_name, seed)
+    out = {}
+    for name, r, fps, _ in cams:
+        first = max(0, int(duration * fps) // 2 - clip // 2)
+        h = hashlib.sha256()
+        t0 = time.process_time()
+        for k in range(clip):
+            h.update(r.render(first + k).tobytes())
+        out[name] = ((time.process_time() - t0) / clip, h.hexdigest())
+    return out
+
+
+def against_baseline(old: Path, presets: list[str], clip: int, repeat: int) -> None:
+    """The renderers of ``old`` (a checkout) and of this one, alternated."""
+    here = Path(__file__).resolve()
+    runs = {"before": [], "after": []}
+    for _ in range(repeat):
+        for label, src in (("before", old / "src"), ("after", here.parents[1] / "src")):
+            env = {**os.environ, "PYTHONPATH": str(src.resolve())}
+            p = subprocess.run([sys.executable, str(here), "--render-json", "--presets", *presets, "--clip", str(clip)],
+                               capture_output=True, text=True, env=env, check=True)
+            runs[label].append(json.loads(p.stdout))
+    print(f"| preset | camera | before CPU ms/frame | after CPU ms/frame | after / before (median of {repeat}) | same frames |")
+    print("|---|---|---|---|---|---|")
+    for p in presets:
+        for cam in runs["after"][0][p]:
+            b = [r[p][cam][0] for r in runs["before"]]
+            a = [r[p][cam][0] for r in runs["after"]]
+            same = all(r[p][cam][1] == runs["before"][0][p][cam][1] for r in runs["before"] + runs["after"])
+            ratio = statistics.median(x / y for x, y in zip(a, b))
+            print(f"| {p} | {cam} | {statistics.median(b) * 1e3:.2f} | {statistics.median(a) * 1e3:.2f} | {ratio:.2f} | "
+                  f"{'yes' if same else 'NO'} |")
+
+
 def whole_session(preset_name: str, repeat: int, seed: int = 0) -> tuple[float, float]:
     walls = []
     for _ in range(repeat):
@@ -109,9 +155,22 @@ def main() -> None:
     ap.add_argument("--presets", nargs="+", default=["quick", "paper"])
     ap.add_argument("--frames", type=int, default=60, help="frames sampled per camera")
     ap.add_argument("--clip", type=int, default=120, help="consecutive frames per camera for the encoder's floor")
-    ap.add_argument("--repeat", type=int, default=1, help="whole-session runs per preset (median)")
+    ap.add_argument("--repeat", type=int, default=1, help="whole-session runs per preset (median); with --baseline, rounds")
+    ap.add_argument("--baseline", type=Path, help="an older checkout: compare its renderers with these (only that)")
+    ap.add_argument("--render-json", action="store_true", help=argparse.SUPPRESS)  # one side of --baseline
     a = ap.parse_args()
     cv2.setNumThreads(1)  # one core for the per-camera figures
+    if a.render_json:
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+        print(json.dumps({p: render_clip(p, a.clip) for p in a.presets}))
+        return
+    if a.baseline:
+        import agrumi
+
+        print(f"# simulate benchmark, renderers against {a.baseline}: {platform.processor() or platform.machine()}, "
+              f"agrumi from {Path(agrumi.__file__).parents[1]}\n")
+        against_baseline(a.baseline, a.presets, a.clip, a.repeat)
+        return
     print(f"# simulate benchmark: {platform.processor() or platform.machine()}, {len(os.sched_getaffinity(0))} cores, Python {sys.version.split()[0]}, OpenCV {cv2.__version__}\n")
     print("| preset | camera | resolution | render frames/s (1 core) | encode frames/s (1 core) |")
     print("|---|---|---|---|---|")

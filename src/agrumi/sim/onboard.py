@@ -63,7 +63,9 @@ class OnboardRenderer:
             # the GoPro's auto exposure takes out half of the session's light
             # (in log): a dull day gets longer exposures, hence more blur
             self.exposure0 /= np.sqrt(lighting.gain)
-        self.world_quads = [(q, quad_shade(q), q.name in ("wall", "ground")) for q in scene.quads + scene.tag_quads]
+        # the scene's quads stand still: their outlines (in the scene frame) are made once, not every frame
+        self.world_quads = [(q, quad_shade(q), q.name in ("wall", "ground"), self._outline(q))
+                            for q in scene.quads + scene.tag_quads]
 
     # -- geometry helpers -------------------------------------------------------------
     def _window(self, pts_cam: np.ndarray, margin: int = 3) -> tuple[int, int, int, int] | None:
@@ -115,12 +117,14 @@ class OnboardRenderer:
         canvas = Canvas(h, w, sky(cells, (w, h)))
         T_C_S = invert(np.block([[R, p[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]]))
         full = (0, h, 0, w)
-        quads = self.world_quads + ([(self._leaf(t), 0.8, False)] if self.storage_leaf else [])
-        quads = [(q, shade, big, None) for q, shade, big in quads]
+        quads = [(q, shade, big, outline, None) for q, shade, big, outline in self.world_quads]
+        if self.storage_leaf:
+            quads.append((self._leaf(t), 0.8, False, None, None))
         if self.scene.leaves is not None:  # leaves swaying in the wind (wind.py)
-            quads += [(q, shade, False, disp) for q, shade, disp in self.scene.leaves.panels(t)]
-        for q, shade, big, disp in quads:
-            win = full if big else self._window((self._outline(q) @ T_C_S[:3, :3].T) + T_C_S[:3, 3])
+            quads += [(q, shade, False, None, disp) for q, shade, disp in self.scene.leaves.panels(t)]
+        for q, shade, big, outline, disp in quads:
+            outline = self._outline(q) if outline is None and not big else outline
+            win = full if big else self._window((outline @ T_C_S[:3, :3].T) + T_C_S[:3, 3])
             if win is None:
                 continue
             y0, y1, x0, x1 = win

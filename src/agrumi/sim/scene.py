@@ -63,9 +63,11 @@ class Quad:
     one_sided: bool = True
     name: str = ""
 
-    @property
+    @functools.cached_property
     def normal(self) -> np.ndarray:
-        """Unit normal of the front face (towards a viewer who sees the texture upright)."""
+        """Unit normal of the front face (towards a viewer who sees the texture
+        upright). Computed once: a quad is never changed in place (transformed
+        makes a new one), and the renderers ask for it on every frame."""
         return np.cross(self.v, self.u)
 
     def corners(self) -> np.ndarray:
