@@ -8,7 +8,9 @@ Conventions (see docs/conventions.md):
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+# scipy's Rotation is imported in the functions that use it: scipy.spatial
+# takes 0.2 s to import, which every command paid at start-up through this module
 
 
 def transform_from_rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -21,11 +23,15 @@ def transform_from_rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 def transform_from_pose(t_xyz: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
     """4x4 transform from a translation (3,) and a unit quaternion xyzw (4,)."""
+    from scipy.spatial.transform import Rotation
+
     return transform_from_rt(Rotation.from_quat(quat_xyzw).as_matrix(), np.asarray(t_xyz, float))
 
 
 def pose_from_transform(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(translation (3,), quaternion xyzw (4,) with w >= 0) of a 4x4 transform."""
+    from scipy.spatial.transform import Rotation
+
     q = Rotation.from_matrix(T[:3, :3]).as_quat()
     if q[3] < 0:
         q = -q
@@ -57,6 +63,8 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 def rotation_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     """(3,3) rotation of ``angle_rad`` about ``axis`` (normalised here)."""
+    from scipy.spatial.transform import Rotation
+
     axis = np.asarray(axis, float)
     return Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle_rad).as_matrix()
 

@@ -30,7 +30,6 @@ import cv2
 import numpy as np
 
 from . import io
-from .clocksync import relative_clock_offset
 from .config import Session, load_session
 from .detection import MarkerJob, detect_markers
 from .errors import InputError
@@ -288,6 +287,7 @@ def shared_body_views(session: Session, rig: dict[str, np.ndarray], progress: Pr
     shift that best overlays their trajectories (each localized with the
     Nelder-Mead rig). Also returns the body-marker detections, for localize.
     """
+    from .clocksync import relative_clock_offset  # here, not at import: it brings in numba's fusion
     from .rig import BodyView
 
     res = localize_frames(session, rig, progress)
