@@ -15,8 +15,9 @@ costs), and the current demo's own per-step table is printed.
     python benchmarks/profile_demo.py [--preset paper] [--baseline /path/to/old/checkout]
 
 ``--baseline`` is a checkout of an older agrumi (its ``src/`` goes first on
-PYTHONPATH); both versions run in the same invocation, one after the other, so
-the ratios compare like with like. It prints Markdown tables (docs/benchmarks.md).
+PYTHONPATH); both versions run in the same invocation, stage by stage (each
+stage by both before the next, their order alternating), so the ratios
+compare like with like. It prints Markdown tables (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -62,13 +63,20 @@ def run_timed(args: list[str], src: Path, numba_cache: Path, log, quiet: bool = 
     return wall, cpu
 
 
-def profile(src: Path, preset: str, seed: int, work: Path, fresh_numba: bool, log) -> list[tuple[str, float, float]]:
-    cache = work / "numba-cache" if fresh_numba else Path(os.environ.get("NUMBA_CACHE_DIR", work / "numba-cache"))
-    rows = []
-    for name, args in stage_commands(work / "session", preset, seed):
-        wall, cpu = run_timed(args, src, cache, log)
-        rows.append((name, wall, cpu))
-        print(f"  {src.parent.name}: {name} {wall:.1f} s wall, {cpu:.1f} s CPU", file=sys.stderr)
+def profile(versions: list[tuple[str, Path]], preset: str, seed: int, root: Path, fresh_numba: bool, log) -> dict:
+    """{label: [(stage, wall s, CPU s)]}: each stage run by every version
+    before the next stage, the versions' order alternating from stage to stage,
+    so that a machine that gets busier or quieter meanwhile weighs on both alike."""
+    rows: dict[str, list] = {label: [] for label, _ in versions}
+    for k, (name, _) in enumerate(stage_commands(root, preset, seed)):
+        for label, src in versions if k % 2 == 0 else versions[::-1]:
+            work = root / label
+            work.mkdir(exist_ok=True)
+            cache = work / "numba-cache" if fresh_numba else Path(os.environ.get("NUMBA_CACHE_DIR", work / "numba-cache"))
+            args = dict(stage_commands(work / "session", preset, seed))[name]
+            wall, cpu = run_timed(args, src, cache, log)
+            rows[label].append((name, wall, cpu))
+            print(f"  {label}: {name} {wall:.1f} s wall, {cpu:.1f} s CPU", file=sys.stderr)
     return rows
 
 
@@ -112,10 +120,8 @@ def main() -> None:
     results = {}
     with tempfile.TemporaryDirectory(prefix="agrumi-profile-") as d:
         log = open(Path(d) / "commands.log", "w")
-        for label, src in versions if args.stages else []:
-            work = Path(d) / label
-            work.mkdir()
-            results[label] = profile(src, args.preset, args.seed, work, args.fresh_numba, log)
+        if args.stages:
+            results = profile(versions, args.preset, args.seed, Path(d), args.fresh_numba, log)
         demo, steps = {}, ""
         if args.demo:
             # each version's whole demo (one process), numba into an empty cache: a first run
