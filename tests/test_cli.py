@@ -140,6 +140,10 @@ def test_demo_fresh_renders_again(quick_session, tmp_path, monkeypatch):
     monkeypatch.setattr(agrumi.pipeline, "simulate", simulate)
     monkeypatch.setattr(agrumi.stages, "run_if_needed", run_if_needed)
     s = copy_session(quick_session, None, tmp_path / "s")
+    (s / "output" / "slam-mono").mkdir(parents=True)
+    (s / "output" / "slam-mono" / "camera_trajectory.csv").write_text("an earlier run's")
     for flags, said in (([], "the stages began with segment"), (["--fresh"], "the simulator was called")):
         res = runner.invoke(app, ["demo", str(s), "--preset", "quick", "--seed", str(QUICK_SEED), "-q", *flags])
         assert res.exit_code == 1 and said in res.output, (flags, res.output)
+        # reused: what an earlier run left in output/ is gone before the stages run, as with a new render
+        assert list((s / "output").iterdir()) == []

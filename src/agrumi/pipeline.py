@@ -85,7 +85,7 @@ def run_demo(
 
     A folder that already holds the session these arguments make, untouched
     (sim.session.reusable_session), is reused instead of rendered again,
-    unless ``fresh``; the stages run again on it either way. A folder that
+    unless ``fresh``: its output/ is emptied and every stage runs again. A folder that
     holds another simulated session is replaced; any other non-empty folder is
     left alone and reported."""
     out = Path(out_dir)
@@ -98,7 +98,14 @@ def run_demo(
     with timed("simulate: reused", timings):  # hashing what is there: well under a second
         sim = None if fresh else reusable_session(out, preset, seed, **(scene or {}))
     stages = ["simulate (reused)" if sim else "simulate", "load session"]
-    if sim is None:
+    if sim is not None:
+        # what an earlier run left (an ORB-SLAM3 run, an export) goes, as it
+        # would with a new render: the demo's outputs are a fresh demo's
+        import shutil
+
+        shutil.rmtree(out / "output", ignore_errors=True)
+        (out / "output").mkdir()
+    else:
         timings.pop()
         with timed("simulate", timings):
             sim = simulate(out, preset, seed=seed, overwrite=True, progress=progress, **(scene or {}))
