@@ -9,7 +9,7 @@ functions compile into an empty cache, as in CI's fresh clone. ``--serial`` adds
 this checkout in one process (``pytest -n 0``), which separates what the
 workers give from what the tests' own changes give.
 
-    python benchmarks/tests.py [--baseline /path/to/old/checkout] [--serial]
+    python benchmarks/tests.py [--baseline /path/to/old/checkout [--baseline-last]] [--serial]
 
 It prints a Markdown table (docs/benchmarks.md, "The test suite").
 """
@@ -53,12 +53,14 @@ def run_suite(checkout: Path, extra: list[str]) -> tuple[float, float, str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--baseline", type=Path, help="a checkout of an older agrumi, timed first")
+    ap.add_argument("--baseline-last", action="store_true",
+                    help="time the baseline after this checkout instead: two runs in opposite orders show the machine's drift")
     ap.add_argument("--serial", action="store_true", help="also this checkout in one process (pytest -n 0)")
     a = ap.parse_args()
     runs = []
     if a.baseline:
         runs.append(("baseline", a.baseline.resolve(), []))
-    runs.append(("this checkout", REPO, []))
+    runs.insert(len(runs) if not a.baseline_last else 0, ("this checkout", REPO, []))
     if a.serial:
         runs.append(("this checkout, one process (-n 0)", REPO, ["-n", "0"]))
     rows = []
