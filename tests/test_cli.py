@@ -124,6 +124,7 @@ def test_demo_fresh_renders_again(quick_session, tmp_path, monkeypatch):
     """``--fresh`` renders even a session that could be reused; without it
     the render is skipped (the stages then run: a stand-in for the first one
     stops the demo there, so nothing is run for real)."""
+    import agrumi.compiled
     import agrumi.pipeline
     import agrumi.stages
     from builders import copy_session
@@ -139,6 +140,7 @@ def test_demo_fresh_renders_again(quick_session, tmp_path, monkeypatch):
 
     monkeypatch.setattr(agrumi.pipeline, "simulate", simulate)
     monkeypatch.setattr(agrumi.stages, "run_if_needed", run_if_needed)
+    monkeypatch.setattr(agrumi.compiled, "start_background_warm_up", lambda: None)  # no stage will need numba's kernels
     s = copy_session(quick_session, None, tmp_path / "s")
     (s / "output" / "slam-mono").mkdir(parents=True)
     (s / "output" / "slam-mono" / "camera_trajectory.csv").write_text("an earlier run's")
