@@ -83,16 +83,22 @@ def per_camera(preset_name: str, n: int, seed: int = 0) -> list[tuple[str, str, 
     return rows
 
 
+def _middle_clip(r, duration: float, fps: float, clip: int) -> tuple[list[np.ndarray], float]:
+    """``clip`` consecutive frames of renderer ``r`` from the middle of the
+    session, and the CPU seconds each took (one core)."""
+    first = max(0, int(duration * fps) // 2 - clip // 2)
+    t0 = time.process_time()
+    frames = [r.render(first + k) for k in range(clip)]
+    return frames, (time.process_time() - t0) / clip
+
+
 def encoder_floor(preset_name: str, clip: int, seed: int = 0) -> list[tuple[str, float, float, float]]:
     """Per video: (camera, encode CPU s per frame, render CPU s per frame, fps), on
     ``clip`` consecutive frames from the middle of the session, one core."""
     duration, cams = _cameras(preset_name, seed)
     rows = []
     for name, r, fps, (crf, enc_preset) in cams:
-        first = max(0, int(duration * fps) // 2 - clip // 2)
-        t0 = time.process_time()
-        frames = [r.render(first + k) for k in range(clip)]
-        render = (time.process_time() - t0) / clip
+        frames, render = _middle_clip(r, duration, fps, clip)
         with tempfile.TemporaryDirectory() as d:
             t0 = time.process_time()
             with VideoWriter(Path(d) / "v.mp4", r.cam.width, r.cam.height, fps, crf, enc_preset) as w:
@@ -109,12 +115,11 @@ def render_clip(preset_name: str, clip: int, seed: int = 0) -> dict[str, tuple[f
     duration, cams = _cameras(preset_name, seed)
     out = {}
     for name, r, fps, _ in cams:
-        first = max(0, int(duration * fps) // 2 - clip // 2)
+        frames, render = _middle_clip(r, duration, fps, clip)
         h = hashlib.sha256()
-        t0 = time.process_time()
-        for k in range(clip):
-            h.update(r.render(first + k).tobytes())
-        out[name] = ((time.process_time() - t0) / clip, h.hexdigest())
+        for f in frames:
+            h.update(f.tobytes())
+        out[name] = (render, h.hexdigest())
     return out
 
 
