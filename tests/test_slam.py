@@ -370,7 +370,8 @@ def test_demo_with_slam_compares_orbslam3_in_both_modes_per_task(vocabulary_file
     ORBvoc.txt would be (PYORBSLAM3_VOCAB), so nothing is trained here. Its
     cost (pytest --durations, one process, by hand): 82-94 s; the
     mono-inertial test whose checks it took over cost 27 s; on the reused
-    session (below), 68 s, with the shared session made before it.
+    session (below), 68 s, with the shared session made before it: the
+    render it no longer makes was about 40 CPU s.
 
     The folder holds the tests' session (conftest's demo, the same preset and
     seed), untouched: the demo reuses it instead of rendering it again, as it

@@ -287,7 +287,7 @@ def shared_body_views(session: Session, rig: dict[str, np.ndarray], progress: Pr
     shift that best overlays their trajectories (each localized with the
     Nelder-Mead rig). Also returns the body-marker detections, for localize.
     """
-    from .clocksync import relative_clock_offset  # here, not at import: it brings in numba's fusion
+    from .clocksync import relative_clock_offset  # here, not at import: it brings in numba's fusion (0.3 s by -X importtime)
     from .rig import BodyView
 
     res = localize_frames(session, rig, progress)

@@ -85,9 +85,9 @@ def run_demo(
 
     A folder that already holds the session these arguments make, untouched
     (sim.session.reusable_session), is reused instead of rendered again,
-    unless ``fresh``: its output/ is emptied and every stage runs again. A folder that
-    holds another simulated session is replaced; any other non-empty folder is
-    left alone and reported."""
+    unless ``fresh``: its output/ is emptied and every stage runs again. A
+    folder that holds another simulated session is replaced; any other
+    non-empty folder is left alone and reported."""
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()) and not _is_agrumi_session(out):
         raise InputError(f"{out}: exists and does not hold an agrumi demo session; choose another folder")

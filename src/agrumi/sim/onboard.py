@@ -63,7 +63,9 @@ class OnboardRenderer:
             # the GoPro's auto exposure takes out half of the session's light
             # (in log): a dull day gets longer exposures, hence more blur
             self.exposure0 /= np.sqrt(lighting.gain)
-        # the scene's quads stand still: their outlines (in the scene frame) are made once, not every frame
+        # the scene's quads stand still: their outlines (in the scene frame) are made once, not every frame.
+        # By hand (cProfile, 60 quick frames, 2026-12-24): the outlines and the quads' normals (now cached,
+        # scene.Quad.normal) were 15 % of the frame; most of the rest is pixel work, cv2.remap a quarter of it
         self.world_quads = [(q, quad_shade(q), q.name in ("wall", "ground"), self._outline(q))
                             for q in scene.quads + scene.tag_quads]
 
