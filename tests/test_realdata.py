@@ -154,9 +154,13 @@ def test_init_from_umi_then_segment_and_evaluate(quick_session, tmp_path):
     truth = read_json(quick_session / "groundtruth/events.json")["tasks"]
     assert len(seg.tasks) == len(truth) == 2
     assert max(abs(a.end_frame - b["end_frame"]) for a, b in zip(seg.tasks, truth)) <= 3
-    from agrumi.evaluate import run_evaluate
+    from agrumi.stages import run_stage
 
-    ev = run_evaluate(path.parent, gt=quick_session / "groundtruth/trajectory.tum", orbslam=demo / "camera_trajectory.csv")
+    # as agrumi evaluate runs it: an on-board-only session with no ground
+    # truth of its own is refused, and evaluated once --gt gives one
+    with pytest.raises(AgrumiError, match="'evaluate' does not apply: no ground truth or motion capture to evaluate against"):
+        run_stage("evaluate", path.parent, orbslam=demo / "camera_trajectory.csv")
+    ev = run_stage("evaluate", path.parent, gt=quick_session / "groundtruth/trajectory.tum", orbslam=demo / "camera_trajectory.csv")
     assert set(ev.methods) == {"orbslam3"} and ev.methods["orbslam3"]["session"]["translation_m"]["rmse"] < 1e-6
     with pytest.raises(AgrumiError, match="exists and is not empty"):
         run_init_from_umi(tmp_path / "mine", umi)

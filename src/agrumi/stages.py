@@ -38,11 +38,18 @@ class Stage:
     writes: tuple[str, ...]  # its files in output/ (folders end in /)
     fields: tuple[str, ...]  # dotted session.yaml prefixes it reads
     media: Callable[[Session], list[Path]]  # its files outside output/
-    applies: Callable[[Session], tuple[bool, str]]  # (runs?, why not)
+    applies: Callable[[Session, dict], tuple[bool, str]]  # (runs?, why not), given its parameters
     run: Callable[..., Any]  # run(session_path, progress=..., **params)
     #: agrumi run's parameters; their keys are what a record compares (a
     #: command's other options, such as segment --clips, do not change the outputs it records)
     params: dict = field(default_factory=dict)
+    #: files of output/ it reads only when the session has a rig (two or more
+    #: external cameras): an on-board-only session has no track to read
+    rig_reads: tuple[str, ...] = ()
+
+    def required(self, session: Session) -> tuple[str, ...]:
+        """The files of output/ it needs on this session."""
+        return self.reads + (self.rig_reads if _has_rig(session)[0] else ())
 
     def recorded(self, params: dict) -> dict:
         return _jsonable({k: params.get(k, v) for k, v in self.params.items()})
@@ -70,18 +77,30 @@ def _groundtruth_media(s: Session) -> list[Path]:
     return [s.path(gt.trajectory)] if gt and gt.trajectory else []
 
 
-def _always(s: Session) -> tuple[bool, str]:
+def _always(s: Session, params: dict | None = None) -> tuple[bool, str]:
     return True, ""
 
 
-def _has_rig(s: Session) -> tuple[bool, str]:
+def _has_rig(s: Session, params: dict | None = None) -> tuple[bool, str]:
     n = len(s.config.external_cameras)
     return (n >= 2, f"on-board only ({n} external camera{'s' * (n != 1)}): no rig, marker poses or trajectory")
 
 
-def _has_groundtruth(s: Session) -> tuple[bool, str]:
+#: agrumi slam's trajectories, which evaluate compares when they are there
+SLAM_TRAJECTORIES = ("slam-mono/camera_trajectory.csv", "slam-mono-inertial/camera_trajectory.csv")
+
+
+def _can_evaluate(s: Session, params: dict | None = None) -> tuple[bool, str]:
+    """A reference (the ground truth, or --gt) and something to compare with
+    it: the track of a session with a rig, or, on board only, agrumi slam's
+    runs or a trajectory given (--orbslam, --estimate)."""
+    params = params or {}
     gt = s.config.groundtruth
-    return (bool(gt and gt.trajectory) and _has_rig(s)[0], "no ground truth or motion capture to evaluate against")
+    if not (params.get("gt") or (gt and gt.trajectory)):
+        return False, "no ground truth or motion capture to evaluate against (give --gt)"
+    if _has_rig(s)[0] or params.get("orbslam") or params.get("estimates") or any((s.output / n).is_file() for n in SLAM_TRAJECTORIES):
+        return True, ""
+    return False, ("on-board only, and no trajectory to evaluate: run 'agrumi slam' first, or give --orbslam or --estimate")
 
 
 def _segment(path, progress=no_progress, **kw):
@@ -148,11 +167,12 @@ STAGES: dict[str, Stage] = {
               _track_writes(), ("onboard", "gripper", "storage_marker", "external_cameras"), _imu_media, _has_rig, _track,
               {"method": "smoother", "max_imu_gap_s": 0.1, "refine_rig": False}),
         # evaluate compares agrumi slam's trajectories too, when they are there
-        Stage("evaluate", ("segment", "track"), ("segments.json", "marker_poses.csv", "trajectory.tum", "time_offsets.json"),
-              ("slam-mono/camera_trajectory.csv", "slam-mono-inertial/camera_trajectory.csv"),
-              ("evaluation.json", "figures/"), ("groundtruth",), _groundtruth_media, _has_groundtruth, _evaluate,
+        # on board only, it compares agrumi slam's runs (or a given trajectory) alone
+        Stage("evaluate", ("segment", "track"), ("segments.json",), SLAM_TRAJECTORIES,
+              ("evaluation.json", "figures/"), ("groundtruth",), _groundtruth_media, _can_evaluate, _evaluate,
               {"gt": None, "gt_format": "tum", "gt_body": None, "T_body_cam": None, "gt_offset": 0.0, "orbslam": None,
-               "orbslam_offset": 0.0, "estimates": {}, "alignment": "se3", "max_diff": 0.01}),
+               "orbslam_offset": 0.0, "estimates": {}, "alignment": "se3", "max_diff": 0.01},
+              rig_reads=("marker_poses.csv", "trajectory.tum", "time_offsets.json")),
     )
 }
 ORDER = list(STAGES)
@@ -187,7 +207,7 @@ def stage_inputs(stage: Stage, session: Session, cache: dict | None = None) -> d
     """What a stage's result depends on: its parameters are added by the caller."""
     raw = io.read_yaml(session.root / "session.yaml")
     files = {}
-    for p in stage.media(session) + [session.output / n for n in stage.reads + stage.optional_reads]:
+    for p in stage.media(session) + [session.output / n for n in stage.required(session) + stage.optional_reads]:
         if p.is_file():
             files[_rel(p, session)] = io.sha256_file(p, cache)
     return {"session_yaml_fields": _config_fields(raw if isinstance(raw, dict) else {}, stage.fields), "files": files}
@@ -254,14 +274,14 @@ def _jsonable(params: dict) -> dict:
 
 
 # -- prerequisites ----------------------------------------------------------------------------
-def check_prerequisites(name: str, session: Session) -> None:
+def check_prerequisites(name: str, session: Session, params: dict | None = None) -> None:
     """One line naming the stage to run first, when a stage's inputs are
     missing, or stale (written by a stage whose own inputs have changed since)."""
     stage = STAGES[name]
-    ok, why = stage.applies(session)
+    ok, why = stage.applies(session, stage.params if params is None else params)
     if not ok:
         raise InputError(f"{session.root / 'session.yaml'}: '{name}' does not apply: {why}")
-    for n in stage.reads:
+    for n in stage.required(session):
         if not (session.output / n).is_file():
             producer = PRODUCER.get(n, "?")
             raise InputError(f"{session.output / n}: not found; run 'agrumi {producer} {session.root}' first")
@@ -296,13 +316,13 @@ def run_if_needed(name: str, session_path: str | Path, force: bool = True, progr
     ``handover``: from ``handed_over``, passed to the stage's function, not recorded."""
     stage = STAGES[name]
     session = load_session(session_path, needs="onboard" if name == "segment" else None)
-    ok, why = stage.applies(session)
+    params = dict(stage.params if params is None else params)
+    ok, why = stage.applies(session, params)
     if not ok:
         return None, why, 0.0
-    params = dict(stage.params if params is None else params)
     if not force and up_to_date(session, stage, params)[0]:
         return None, "up to date", 0.0
-    check_prerequisites(name, session)
+    check_prerequisites(name, session, params)
     rec = read_record(session, name) or {}
     cache = rec.get("hash_cache") if isinstance(rec.get("hash_cache"), dict) else {}
     inputs = stage_inputs(stage, session, cache)
@@ -317,7 +337,7 @@ def run_stage(name: str, session_path: str | Path, progress: ProgressFn = no_pro
     """One stage, as its command runs it: prerequisites checked (a stage that
     does not apply is an error here), its function called, its record written."""
     session = load_session(session_path, needs="onboard" if name == "segment" else None)
-    ok, why = STAGES[name].applies(session)
+    ok, why = STAGES[name].applies(session, params)
     if not ok:
         raise InputError(f"{session.root / 'session.yaml'}: '{name}' does not apply: {why}")
     return run_if_needed(name, session_path, True, progress, params)[0]
