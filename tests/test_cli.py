@@ -149,3 +149,24 @@ def test_demo_fresh_renders_again(quick_session, tmp_path, monkeypatch):
         assert res.exit_code == 1 and said in res.output, (flags, res.output)
         # reused: what an earlier run left in output/ is gone before the stages run, as with a new render
         assert list((s / "output").iterdir()) == []
+
+
+def test_simulate_onboard_only_reaches_the_simulator_and_is_said(tmp_path, monkeypatch):
+    """`agrumi simulate --onboard-only` asks the library for a session with no
+    external camera and says so (the session itself: tests/test_slam.py's
+    on-board-only test); without the flag it asks for the cameras."""
+    import agrumi.sim.session
+    from agrumi.sim.session import SimulationResult
+
+    asked = []
+
+    def simulate(out, preset, **k):
+        asked.append(k["onboard_only"])
+        return SimulationResult(out, 13.6, 2, 816, {} if k["onboard_only"] else {"cam0": 420, "cam1": 421})
+
+    monkeypatch.setattr(agrumi.sim.session, "simulate", simulate)
+    res = runner.invoke(app, ["simulate", str(tmp_path / "a"), "--onboard-only"])
+    assert res.exit_code == 0 and "on-board 816 frames, no external camera." in " ".join(res.output.split()), res.output
+    res = runner.invoke(app, ["simulate", str(tmp_path / "b")])
+    assert res.exit_code == 0 and "cam0 420, cam1 421 frames." in " ".join(res.output.split()), res.output
+    assert asked == [True, None]

@@ -270,18 +270,20 @@ def umi_size_session(tmp_path_factory):
     the fingers' mask). At the quick preset's 480x360 monocular ORB-SLAM3's map
     is wrong throughout on some sessions (quick seed 0: 405 and 474 mm per
     task after Sim(3)); at 960x720 the tasks after the first are within a few
-    millimetres (docs/benchmarks.md). No track:
-    ``evaluate`` compares ORB-SLAM3 alone, as for a session with no external
-    cameras. Its cost (pytest --durations, one process, by hand): 40 s for
-    this fixture and 64 s for the test, against 34 s for the 480x360 test
-    it replaced."""
+    millimetres (docs/benchmarks.md). On board only, as UMI records
+    (``simulate(onboard_only=True)``: the same scene, motion and on-board
+    videos, no external camera): ``evaluate`` compares ORB-SLAM3 alone. Its
+    cost (pytest --durations, one process, by hand): 40 s for this fixture
+    and 64 s for the test, against 34 s for the 480x360 test it replaced;
+    the simulator's CPU for the fixture's render, by /usr/bin/time: 68 s with
+    the external cameras it never read, 54 s without."""
     from conftest import QUICK_SEED
 
     from agrumi.sim.session import simulate
     from agrumi.stages import run_stage
 
     root = tmp_path_factory.mktemp("slam-umi-size") / f"quick-seed{QUICK_SEED}-960x720"
-    simulate(root, "quick", seed=QUICK_SEED, onboard_size=(960, 720))
+    simulate(root, "quick", seed=QUICK_SEED, onboard_size=(960, 720), onboard_only=True)
     from agrumi.video import VideoReader
 
     for clip in ("video.mp4", "gripper_calibration.mp4"):
@@ -289,6 +291,26 @@ def umi_size_session(tmp_path_factory):
             assert (r.width, r.height) == (960, 720)
     run_stage("segment", root)
     return root
+
+
+def test_an_onboard_only_session_is_the_same_session_without_its_cameras(umi_size_session, quick_session, tmp_path):
+    """simulate(onboard_only=True): no external camera in the folder or in
+    session.yaml, and the seed's session otherwise (the same motion, tasks and
+    IMU as the tests' session with its cameras). With no trajectory to
+    compare yet, evaluate says what to run first."""
+    from builders import copy_session
+
+    from agrumi.config import load_session
+    from agrumi.errors import InputError
+    from agrumi.stages import run_stage
+
+    cfg = load_session(umi_size_session).config
+    assert cfg.external_cameras == {} and cfg.groundtruth.rig is None
+    assert not (umi_size_session / "external").exists() and not list((umi_size_session / "calibration").glob("cam*"))
+    for f in ("groundtruth/trajectory.tum", "groundtruth/events.json", "groundtruth/imu.json", "onboard/imu_data.json"):
+        assert (umi_size_session / f).read_bytes() == (quick_session / f).read_bytes(), f
+    with pytest.raises(InputError, match="on-board only, and no trajectory to evaluate: run 'agrumi slam' first"):
+        run_stage("evaluate", copy_session(umi_size_session, None, tmp_path / "s"))
 
 
 @needs_orbslam3
@@ -306,8 +328,9 @@ def test_monocular_orbslam3_tracks_every_task_to_a_few_millimetres(umi_size_sess
     and those two tasks were 0.8 and 1.1 mm. Measured on this session at
     960x720, pace 1, forwards (hand runs, alone and with a core taken by a
     render): 99.9 % tracked, the first task 3.1-4.1 mm, the second 0.8-1.8 mm."""
-    from agrumi.evaluate import markdown_table, run_evaluate
+    from agrumi.evaluate import markdown_table
     from agrumi.slam import run_slam
+    from agrumi.stages import run_stage
 
     r = run_slam(umi_size_session, mode="mono", vocabulary=vocabulary_file, pace=1.0)
     assert list(r.passes) == ["map", "localize"]
@@ -321,7 +344,7 @@ def test_monocular_orbslam3_tracks_every_task_to_a_few_millimetres(umi_size_sess
     t, xyz, q = io.read_tum(umi_size_session / "groundtruth" / "trajectory.tum")
     d = io.read_umi_camera_trajectory(out / "camera_trajectory.csv")
     assert np.allclose(d["timestamp"], t, atol=1e-6)  # one row per frame, on the session clock
-    e = run_evaluate(umi_size_session)  # ORB-SLAM3 alone: the session has no track
+    e = run_stage("evaluate", umi_size_session)  # as agrumi evaluate runs it: ORB-SLAM3 alone, on board only
     assert list(e.methods) == ["orbslam3-mono"]
     m = e.methods["orbslam3-mono"]
     assert m["alignment"] == "sim3" and len(m["tasks"]) == len(e.tasks) >= 2

@@ -170,6 +170,7 @@ def simulate(
     wind: float = typer.Option(0.0, help="Wind speed at the canopy (m/s, 0-15; 3 is a gentle breeze): leaves in front of the trees sway in it. 0: a still scene."),
     repeating_foliage: bool = typer.Option(False, "--repeating-foliage", help="The trees' foliage is one 0.5 m tile repeated, as a real row looks alike everywhere."),
     onboard_size: Optional[str] = typer.Option(None, help="On-board video size WIDTHxHEIGHT (default: the preset's; 960x720 is what UMI runs ORB-SLAM3 at)."),
+    onboard_only: bool = typer.Option(False, "--onboard-only", help="Record no external camera, as UMI records (the GoPro alone): for segment and agrumi slam; the same session otherwise."),
     overwrite: bool = typer.Option(False, help="Replace OUT_DIR if it is not empty."),
     quiet: bool = QuietOpt,
 ) -> None:
@@ -183,10 +184,11 @@ def simulate(
         _fail(e)
     r = _run(quiet, run, out_dir, preset, seed=seed, n_tasks=tasks, n_external=cameras, finger_dropout=finger_dropout,
              storage_occluded=storage_occluded or None, wind=wind, repeating_foliage=repeating_foliage or None,
-             onboard_size=size, overwrite=overwrite)
+             onboard_size=size, onboard_only=onboard_only or None, overwrite=overwrite)
     if not quiet:
         ext = ", ".join(f"{k} {v}" for k, v in r.external_frames.items())
-        out.print(f"Wrote {r.path}: {r.duration_s:.1f} s, {r.n_tasks} tasks, on-board {r.onboard_frames} frames, {ext} frames.")
+        out.print(f"Wrote {r.path}: {r.duration_s:.1f} s, {r.n_tasks} tasks, on-board {r.onboard_frames} frames, "
+                  + (f"{ext} frames." if ext else "no external camera."))
 
 
 @app.command()

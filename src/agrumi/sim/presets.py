@@ -40,6 +40,11 @@ class Preset:
     #: the wall's foliage is one 0.5 m tile repeated (scene.FOLIAGE_TILE_PX),
     #: as a real row looks alike everywhere, instead of one 4 x 3 m texture
     repeating_foliage: bool = False
+    #: no external camera is recorded: the session UMI itself records (the
+    #: GoPro alone), for segment and for ORB-SLAM3 against the ground truth.
+    #: The scene is still drawn with its cameras, so the seed's layout, motion,
+    #: light and on-board videos are those of the session with them
+    onboard_only: bool = False
 
 
 PRESETS: dict[str, Preset] = {
@@ -63,6 +68,7 @@ def get_preset(
     wind: float | None = None,
     repeating_foliage: bool | None = None,
     onboard_size: tuple[int, int] | None = None,
+    onboard_only: bool | None = None,
 ) -> Preset:
     from ..errors import InputError
 
@@ -99,6 +105,8 @@ def get_preset(
             raise InputError(f"--onboard-size must be WIDTHxHEIGHT, both even, the height {MIN_ONBOARD_HEIGHT} to "
                              f"{MAX_ONBOARD_HEIGHT} and the width 1 to 2 times it (960x720 is UMI's SLAM size), got {w}x{h}")
         p = replace(p, onboard_size=(int(w), int(h)))
+    if onboard_only is not None:
+        p = replace(p, onboard_only=onboard_only)
     return p
 
 

@@ -162,6 +162,7 @@ def simulate(
     wind: float | None = None,
     repeating_foliage: bool | None = None,
     onboard_size: tuple[int, int] | None = None,
+    onboard_only: bool | None = None,
     overwrite: bool = False,
     workers: int | None = None,
     progress: ProgressFn = no_progress,
@@ -175,12 +176,14 @@ def simulate(
     the seed draws (layout, apples, motion, light, clocks). ``onboard_size``
     (width, height) renders the on-board videos at another size than the
     preset's, the same lens scaled: the quick preset's 480x360 is too small
-    for ORB-SLAM3, which UMI runs at 960x720 (docs/benchmarks.md)."""
+    for ORB-SLAM3, which UMI runs at 960x720 (docs/benchmarks.md).
+    ``onboard_only``: no external camera recorded (Preset.onboard_only), the
+    same session otherwise."""
     if isinstance(preset, Preset):
         p = preset
     else:
         p = get_preset(preset, n_tasks, n_external, finger_dropout, storage_occluded, wind, repeating_foliage,
-                       onboard_size)
+                       onboard_size, onboard_only)
     out = Path(out_dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
         raise InputError(f"{out}: already exists and is not empty (pass --overwrite to replace it)")
@@ -326,6 +329,8 @@ def made_with(p: Preset, seed: int, scene: sc.Scene | None = None) -> str:
         made += f", repeating foliage (a {sc.FOLIAGE_TILE_M:g} m tile)"
     if p.name in PRESETS and p.onboard_size != PRESETS[p.name].onboard_size:
         made += f", on board {p.onboard_size[0]}x{p.onboard_size[1]}"
+    if p.onboard_only:
+        made += ", on board only (no external camera)"
     return made
 
 
@@ -352,7 +357,8 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
             t0 += p.blackout_period_s
 
     for d in ("onboard", "external", "calibration", "groundtruth", "output"):
-        (root / d).mkdir()
+        if not (d == "external" and p.onboard_only):
+            (root / d).mkdir()
     # -- videos -----------------------------------------------------------------------
     w, h = p.onboard_size
     onboard_cam = UMI_GOPRO_2_7K.scaled(w, h)
@@ -364,7 +370,8 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
     n_cal = int(np.floor(cal.duration * p.onboard_fps)) + 1
     jobs.append(VideoJob("gripper calibration", cal_renderer, n_cal, root / "onboard/gripper_calibration.mp4", p.onboard_fps))
     n_ext = {}
-    for k, rig in enumerate(scene.rigs):
+    recorded = [] if p.onboard_only else scene.rigs  # the rigs are drawn either way: the seed's scene is the same
+    for k, rig in enumerate(recorded):
         r = ExternalRenderer(rig, scene, motion, clock_offsets[rig.name], seed, blackouts, p.external_fps, lighting, lighting.camera_gain[k])
         n_ext[rig.name] = external_frame_count(motion.duration, clock_offsets[rig.name], tails[rig.name], p.external_fps)
         # webcam-like streams: a lighter encoder setting, as such cameras record
@@ -373,7 +380,7 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
     # -- sensor data and calibration ---------------------------------------------------
     io.write_imu_json(root / "onboard/imu_data.json", imu, p.onboard_fps, start_date)
     io.write_openicc_intrinsics(root / "calibration/gopro_intrinsics_2_7k.json", UMI_GOPRO_2_7K, 59.94005994005994)
-    for rig in scene.rigs:
+    for rig in recorded:
         io.write_pinhole_intrinsics(root / f"calibration/{rig.name}_intrinsics.json", rig.camera)
     # -- ground truth ------------------------------------------------------------------
     t_frames = np.arange(n_onboard) / p.onboard_fps
@@ -390,10 +397,11 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
     events = ground_truth_events(motion, scene, p.onboard_fps)
     io.write_json(root / "groundtruth/events.json", {"fps": p.onboard_fps, "tasks": events,
                                                           "blackouts_s": [list(b) for b in blackouts]})
-    io.write_json(
-        root / "groundtruth/rig.json",
-        {"cameras": {r.name: {"T_world_cam": T_W_S @ r.T_S_cam, "clock_offset": clock_offsets[r.name]} for r in scene.rigs}},
-    )
+    if recorded:
+        io.write_json(
+            root / "groundtruth/rig.json",
+            {"cameras": {r.name: {"T_world_cam": T_W_S @ r.T_S_cam, "clock_offset": clock_offsets[r.name]} for r in recorded}},
+        )
     io.write_csv(
         root / "groundtruth/imu_biases.csv",
         ["t", "bgx", "bgy", "bgz", "bax", "bay", "baz"],
@@ -445,7 +453,7 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
                 "intrinsics": f"calibration/{r.name}_intrinsics.json",
                 "tag": {"id": r.tag_id, "size_m": r.tag_size, "T_tag_cam": _T(invert(r.T_cam_tag))},
             }
-            for r in scene.rigs
+            for r in recorded
         },
         "thresholds": {
             "max_gripper_width_m": sc.MAX_WIDTH,
@@ -455,7 +463,7 @@ def _write_session(root: Path, p: Preset, seed: int, workers: int, progress: Pro
         "groundtruth": {
             "trajectory": "groundtruth/trajectory.tum",
             "events": "groundtruth/events.json",
-            "rig": "groundtruth/rig.json",
+            **({"rig": "groundtruth/rig.json"} if recorded else {}),
             "gripper_width": "groundtruth/gripper_width.csv",
             "imu": "groundtruth/imu.json",
         },
