@@ -88,6 +88,12 @@ class RotationTracker:
     corners on the previous frame, and so depends on that frame alone (the
     range before decodes it, see ``detection``)."""
 
+    # What it costs (by hand: cProfile of one detection worker's range, paper
+    # on-board video 960x720, one core, 2026-12-24): per frame 4.6 ms
+    # decoding, 2.1 ms calcOpticalFlowPyrLK and 0.9 ms the rest of this
+    # class, against 0.7 ms for the markers; this is what keeps agrumi
+    # segment from decoding's speed (docs/benchmarks.md)
+
     def __init__(self, camera, mask: np.ndarray | None = None, fixed_box: np.ndarray | None = None) -> None:
         self.camera, self.scale = camera, TRACK_WIDTH / camera.width
         h, w = int(round(camera.height * self.scale)), TRACK_WIDTH

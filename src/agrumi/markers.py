@@ -286,6 +286,10 @@ class TrackingDetector:
             found = self._in_window(gray, self._window(c, gray.shape, self.margin), perimeter)
             out.update({k: v for k, v in found.items() if k in self.ids})
         missing = self.ids - set(out)
+        # By hand (localize's tracker on a paper-preset external video, one
+        # core, 2026-12-24): about 4 ms of CPU a frame, of it 1.7 ms decoding,
+        # 1.1 ms this search (0.5 calls a frame at 2.2 ms), 0.5 ms the windows
+        # above and 0.8 ms refine_corners_by_edges.
         # Lost markers are looked for on a ~coarse_width-wide image every few calls:
         # the storage marker matters when near, and is large in the image then.
         if missing and self.calls % self.coarse_every == 0:
