@@ -29,6 +29,9 @@ SHARED_DATA = REPO.parent / "shared" / "data"
 # compiling the kernels the demo compiles. pytest with a warm numba cache:
 # 6:20 in one process before; 4:34 with the workers, 5:02 and 5:30 once the
 # ORB-SLAM3 mono-inertial test (about 25 s) was added.
+# Later (2026-12-24, /usr/bin/time): the occluded session on board only 33 CPU s
+# against 52 s with its two cameras, the on-board videos the same bytes; it is
+# rendered twice a run (here and test_cli's one-core render).
 
 
 def pytest_collection_modifyitems(session, config, items):
@@ -141,12 +144,14 @@ def dropout_session(tmp_path_factory) -> Path:
 def occluded_session(tmp_path_factory) -> Path:
     """Quick preset, seed 3, a leaf swaying in front of the storage marker,
     rendered by the library on every core: test_segment segments it,
-    test_cli renders it again on one core and compares the bytes. Read-only."""
+    test_cli renders it again on one core and compares the bytes. On board
+    only (simulate(onboard_only=True)): no test reads its external videos,
+    whose bytes with one worker and with two test_simulator compares. Read-only."""
 
     def make(root):
         from agrumi.sim.session import simulate
 
-        return simulate(root / "occluded", "quick", seed=3, storage_occluded=True).path
+        return simulate(root / "occluded", "quick", seed=3, storage_occluded=True, onboard_only=True).path
 
     yield from _read_only(_once(tmp_path_factory, "occluded", make))
 

@@ -19,16 +19,19 @@ runner = CliRunner()
 def test_same_seed_same_session_and_quiet_prints_nothing(tmp_path, occluded_session, quick_session):
     """`agrumi simulate --quiet` on one core prints nothing and writes exactly
     what the library wrote for the same arguments on every core; another seed
-    gives another session."""
+    gives another session. The shared session is on board only
+    (conftest.occluded_session), so this is also `--onboard-only` end to end;
+    test_simulator compares the external videos' bytes with one worker and two."""
     a = tmp_path / "a"
     one_core = lambda: os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # noqa: E731
     res = subprocess.run([sys.executable, "-m", "agrumi", "simulate", str(a), "--preset", "quick", "--seed", "3",
-                          "--storage-occluded", "--quiet"], capture_output=True, text=True, preexec_fn=one_core)
+                          "--storage-occluded", "--onboard-only", "--quiet"], capture_output=True, text=True, preexec_fn=one_core)
     assert res.returncode == 0, res.stderr
     assert res.stdout == "" and res.stderr == ""
     da = digest(a)
     db = digest(occluded_session)
-    assert "onboard/video.mp4" in da and "external/cam1.mp4" in da and "session.yaml" in da
+    assert "onboard/video.mp4" in da and "onboard/gripper_calibration.mp4" in da and "session.yaml" in da
+    assert not any(k.startswith("external/") for k in da)
     assert da == db
     ta = read_tum(a / "groundtruth/trajectory.tum")[1]
     tq = read_tum(quick_session / "groundtruth/trajectory.tum")[1]
