@@ -94,6 +94,11 @@ def detect_markers(jobs: list[MarkerJob], label: str = "detect", progress: Progr
         # threaded process aborted in the test suite. The cost is the workers'
         # imports (~0.6 s) and that a script calling this needs the usual
         # ``if __name__ == "__main__":`` guard (Python's rule for spawn).
+        # Starting the pool before a stage loads its session and hashes its
+        # inputs, so that the workers' start-up runs beside the stage's, was
+        # tried and not kept (by hand, 2026-12-24, localize on a paper session,
+        # 8 runs of each alternated: median 7.25 s against 7.04 s): on 2 cores
+        # the start-ups compete for the same cores.
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(min(workers, len(units)), mp_context=ctx, initializer=_init_worker,
                                  initargs=(counts := ctx.Array("i", len(units), lock=False),)) as pool:
