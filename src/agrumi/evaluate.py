@@ -155,13 +155,11 @@ def agrumi_slam_runs(session) -> list[tuple[str, Trajectory | None, dict, str]]:
     """``agrumi slam``'s trajectories of the session, one per mode it was run in:
     (name, tracked poses or None where it tracked too few to align, every
     frame's row, mode). Times on the session clock."""
-    from .slam import MODES, output_folder
+    from .slam import finished_runs, output_folder
 
     runs = []
-    for mode in MODES:
+    for mode in finished_runs(session.output):
         d = session.output / output_folder(mode)
-        if not (d / "camera_trajectory.csv").is_file() or not (d / "slam.json").is_file():
-            continue
         frames = io.read_umi_camera_trajectory(d / "camera_trajectory.csv")
         traj = read(d / "camera_trajectory.csv", "umi") if (~frames["is_lost"]).sum() >= 3 else None
         runs.append((f"orbslam3-{mode}", traj, frames, mode))

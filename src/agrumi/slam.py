@@ -109,6 +109,14 @@ OUTPUTS = ("camera_trajectory.csv", "slam_frames.csv", "slam.json")
 
 def output_folder(mode: str) -> str:
     return f"slam-{mode}"
+
+
+def finished_runs(output: Path) -> list[str]:
+    """The modes ``agrumi slam`` has written a run of into ``output`` (its
+    trajectory and its slam.json), in MODES' order: what evaluate compares."""
+    return [m for m in MODES if all((output / output_folder(m) / n).is_file() for n in ("camera_trajectory.csv", "slam.json"))]
+
+
 #: a test hook: the child kills itself with SIGSEGV after this many frames,
 #: as ORB-SLAM3 does when it crashes (tests/test_slam.py)
 CRASH_ENV = "AGRUMI_SLAM_TEST_CRASH_AFTER"

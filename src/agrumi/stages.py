@@ -98,7 +98,9 @@ def _can_evaluate(s: Session, params: dict | None = None) -> tuple[bool, str]:
     gt = s.config.groundtruth
     if not (params.get("gt") or (gt and gt.trajectory)):
         return False, "no ground truth or motion capture to evaluate against (give --gt)"
-    if _has_rig(s)[0] or params.get("orbslam") or params.get("estimates") or any((s.output / n).is_file() for n in SLAM_TRAJECTORIES):
+    from .slam import finished_runs  # what evaluate itself picks up (evaluate.agrumi_slam_runs)
+
+    if _has_rig(s)[0] or params.get("orbslam") or params.get("estimates") or finished_runs(s.output):
         return True, ""
     return False, ("on-board only, and no trajectory to evaluate: run 'agrumi slam' first, or give --orbslam or --estimate")
 
